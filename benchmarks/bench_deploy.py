@@ -1,0 +1,88 @@
+"""Avoiding deployment cost: batched vs one episode at a time, and physics alone.
+
+1. Batched free deployment of --episodes rollouts (the `slfm deploy` code path), with its
+   split into policy, environment and the rest.
+2. Physics alone: the very same MuJoCo steps (the commanded positions the deployment
+   produced, row for row and step for step) replayed through AvoidingEnv with no policy,
+   using both cores.
+3. The same episodes deployed one at a time (--single N of them, scaled to all).
+
+Run: python -m benchmarks.bench_deploy --checkpoint RUN_DIR [--episodes 480] [--single 48]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from protocols.deploy import deploy_avoiding
+from slfm_cli import checkpoint
+from tasks.avoiding import AvoidingEnv, AvoidingPhysics
+
+
+def physics_alone(steps) -> tuple[float, int]:
+    """Replay the deployment's commanded positions: identical MuJoCo work, no policy."""
+    n = int(steps.episode.max()) + 1
+    horizon = int(steps.step.max())
+    commanded = np.zeros((horizon + 1, n, 2))
+    live = np.zeros((horizon + 1, n), dtype=bool)
+    ep, st = steps.episode.to_numpy(), steps.step.to_numpy()
+    commanded[st, ep, 0], commanded[st, ep, 1] = steps.des_x.to_numpy(), steps.des_y.to_numpy()
+    live[st, ep] = True
+    physics = AvoidingPhysics(nthread=2)
+    env = AvoidingEnv(n, physics)
+    previous = env.commanded()
+    start = time.perf_counter()
+    for t in range(1, horizon + 1):
+        actions = np.where(live[t][:, None], commanded[t] - previous, 0.0)
+        env.step(actions, active=live[t])
+        previous = np.where(live[t][:, None], commanded[t], previous)
+    elapsed = time.perf_counter() - start
+    physics.close()
+    return elapsed, int(live.sum())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--episodes", type=int, default=480)
+    parser.add_argument("--single", type=int, default=48, help="episodes run one at a time")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
+    episodes, steps, timing = deploy_avoiding(ck, args.seed, args.episodes, progress=False)
+    physics_s, physics_steps = physics_alone(steps)
+    single_s = 0.0
+    for e in range(args.single):
+        t0 = time.perf_counter()
+        _single_episode(ck, args.seed, e)
+        single_s += time.perf_counter() - t0
+    result = {
+        "episodes": args.episodes, "control_steps": timing["control_steps"],
+        "policy_calls": timing["policy_calls"], "batched_total_s": timing["total_s"],
+        "batched_policy_s": timing["policy_s"], "batched_env_s": timing["env_s"],
+        "batched_other_s": timing["other_s"], "physics_alone_s": physics_s,
+        "physics_steps_replayed": physics_steps,
+        "ratio_batched_to_physics": timing["total_s"] / physics_s,
+        "single_s_per_episode": single_s / max(args.single, 1),
+        "single_scaled_to_all_s": single_s / max(args.single, 1) * args.episodes,
+    }
+    print(json.dumps(result, indent=2))
+
+
+def _single_episode(ck, seed: int, episode: int) -> None:
+    from protocols.rollout import Rollouts
+
+    physics = AvoidingPhysics(nthread=1)
+    try:
+        runner = Rollouts(ck, seed, AvoidingEnv(1, physics))
+        runner.run(runner.initial(np.array([episode])))
+    finally:
+        physics.close()
+
+
+if __name__ == "__main__":
+    main()

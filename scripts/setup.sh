@@ -1,0 +1,12 @@
+#!/usr/bin/env bash
+# Create .venv with slfm and its test tools. torch is installed first and pinned: a bare
+# `torch` requirement on a machine without it would pull a multi-GB CUDA build.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+    "$PY" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip
+.venv/bin/python -m pip install -q "torch==${SLFM_TORCH_VERSION:-2.13.0}"
+.venv/bin/python -m pip install -q -e ".[dev]"

@@ -1,0 +1,204 @@
+"""The `slfm` command. Heavy imports (torch, mujoco) happen inside the commands."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="Evaluation harness for source-intervenable flow-matching policies (SL-FM).")
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code=1)
+
+
+def _known_errors() -> tuple[type[Exception], ...]:
+    from slfm_cli.checkpoint import CheckpointError
+    from slfm_cli.config import ConfigError
+    from slfm_cli.data import DataError
+    from slfm_cli.tables import TableError
+    from slfm_cli.train import TrainingError
+
+    errors = [ConfigError, CheckpointError, DataError, TableError, TrainingError]
+    try:
+        from slfm_cli.safe_pickle import UnsafePickleError
+
+        errors.append(UnsafePickleError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def _parse_sets(items: list[str]) -> dict:
+    """`section.key=value` pairs, values read as TOML literals (bare words as strings)."""
+    import tomllib
+
+    from slfm_cli.config import ConfigError
+
+    out: dict = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or "." not in key:
+            raise ConfigError(f"--set expects section.key=value, got '{item}'")
+        try:
+            parsed = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError:
+            parsed = value
+        section, name = key.split(".", 1)
+        out.setdefault(section, {})[name] = parsed
+    return out
+
+
+@app.command()
+def train(
+    task: Annotated[str, typer.Option(help="Task name: crossing | avoiding.")] = "crossing",
+    method: Annotated[str, typer.Option(help="slfm | slfm-nolift | fm.")] = "slfm",
+    seed: Annotated[int, typer.Option(help="Training seed (weights, batches, noise).")] = 0,
+    out: Annotated[Path, typer.Option(help="Run folder for checkpoints and logs.")] = Path("runs/run"),
+    config: Annotated[Path | None, typer.Option(help="TOML file with config overrides.")] = None,
+    preset: Annotated[str | None, typer.Option(help="paper | cpu.")] = None,
+    device: Annotated[str | None, typer.Option(help="cpu | cuda.")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Override train.epochs.")] = None,
+    data: Annotated[Path | None, typer.Option(help="Data root (holds d3il/); default $SLFM_DATA.")] = None,
+    set_: Annotated[list[str], typer.Option("--set", help="Extra override, e.g. model.width=128.")] = [],
+    resume: Annotated[bool, typer.Option(help="Continue an interrupted run in --out.")] = False,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Train a policy on a task and write its checkpoint to --out."""
+    try:
+        from slfm_cli import config as config_mod
+        from slfm_cli.train import train as run_train
+        from tasks.registry import get_task
+
+        t = get_task(task)
+        overrides = _parse_sets(set_)
+        if device is not None:
+            overrides.setdefault("train", {})["device"] = device
+        if epochs is not None:
+            overrides.setdefault("train", {})["epochs"] = epochs
+        toml = config_mod.load_toml(config) if config else None
+        cfg = config_mod.build(task, method, seed, t.defaults(), preset, toml, overrides)
+        model_file = out / "model.safetensors"
+        if model_file.exists() and not resume:
+            _fail(f"{out} already holds a checkpoint; pass --resume to continue it or choose another --out")
+        dataset = t.dataset(cfg, data)
+        result = run_train(cfg, dataset, out, resume=resume, progress=progress)
+    except _known_errors() as exc:
+        _fail(str(exc))
+    typer.echo(f"trained {cfg.method} on {cfg.task} (seed {cfg.seed}) for {result.epochs} epochs "
+               f"in {result.seconds:.1f} s -> {out / 'model.safetensors'}")
+
+
+@app.command()
+def deploy(
+    checkpoint: Annotated[Path, typer.Option(help="Checkpoint file or run folder.")],
+    out: Annotated[Path, typer.Option(help="Folder for the result tables.")],
+    samples: Annotated[int, typer.Option(help="crossing: samples per handle and state.")] = 2000,
+    paths: Annotated[int, typer.Option(help="crossing: integration paths kept per handle.")] = 48,
+    episodes: Annotated[int, typer.Option(help="avoiding: rollouts.")] = 480,
+    seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
+    task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
+    trajectories: Annotated[bool, typer.Option(help="avoiding: also write per-step positions.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Free deployment of a trained policy; writes per-sample / per-episode Parquet tables."""
+    try:
+        from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.tables import write_table
+
+        if samples < 1 or episodes < 1:
+            _fail("--samples and --episodes must be >= 1")
+        ck = ck_mod.load(checkpoint, expect_task=task)
+        cfg = ck.cfg
+        eval_seed = cfg.seed if seed is None else seed
+        tag = f"{cfg.method}-s{cfg.seed}" + ("" if eval_seed == cfg.seed else f"-e{eval_seed}")
+        extra = {"checkpoint": str(checkpoint), "eval_seed": eval_seed}
+        if cfg.task == "crossing":
+            from protocols.crossing_eval import sample_crossing
+
+            table, path_table = sample_crossing(ck, eval_seed, samples, min(paths, samples))
+            write_table(table, out / f"crossing_samples-{tag}.parquet", "crossing_samples", cfg.to_dict(), extra)
+            write_table(path_table, out / f"crossing_paths-{tag}.parquet", "crossing_paths", cfg.to_dict(), extra)
+            typer.echo(f"wrote {len(table)} samples to {out}")
+        else:
+            from protocols.deploy import deploy_avoiding
+
+            episodes_df, steps_df, timing = deploy_avoiding(ck, eval_seed, episodes, progress=progress,
+                                                            keep_trajectories=trajectories)
+            extra["timing"] = timing
+            write_table(episodes_df, out / f"avoiding_episodes-{tag}.parquet", "avoiding_episodes",
+                        cfg.to_dict(), extra)
+            if trajectories:
+                write_table(steps_df, out / f"avoiding_steps-{tag}.parquet", "avoiding_steps",
+                            cfg.to_dict(), extra)
+            typer.echo(f"{episodes} episodes: success {episodes_df.success.mean():.3f}; "
+                       f"{timing['total_s']:.1f} s -> {out}")
+    except _known_errors() as exc:
+        _fail(str(exc))
+
+
+@app.command()
+def intervene(
+    checkpoint: Annotated[Path, typer.Option(help="Avoiding checkpoint file or run folder.")],
+    out: Annotated[Path, typer.Option(help="Folder for the per-pair table.")],
+    pairs: Annotated[str, typer.Option(help="'all' (every unordered pair) or a list like 0-1,2-3.")] = "all",
+    window: Annotated[int, typer.Option(help="Policy calls the intervention lasts.")] = 5,
+    states: Annotated[int, typer.Option(help="Matched decision states.")] = 64,
+    entropy_threshold: Annotated[float, typer.Option(
+        help="Decision call: entropy of pi(.|s) at least this fraction of ln K.")] = 0.5,
+    candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
+    chunk: Annotated[int, typer.Option(help="Matched states per resumable part.")] = 16,
+    seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
+) -> None:
+    """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
+    try:
+        from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.config import ConfigError
+
+        if window < 1:
+            raise ConfigError("--window must be >= 1")
+        if states < 1 or chunk < 1 or candidates < 0:
+            raise ConfigError("--states and --chunk must be >= 1, --candidates >= 0")
+        if not 0.0 <= entropy_threshold <= 1.0:
+            raise ConfigError("--entropy-threshold must lie in [0, 1]")
+        ck = ck_mod.load(checkpoint, expect_task="avoiding")
+        from protocols.intervene import InterveneConfig, parse_pairs
+        from protocols.intervene import intervene as run_intervene
+
+        eval_seed = ck.cfg.seed if seed is None else seed
+        cfg = InterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window,
+                              n_states=states, entropy_threshold=entropy_threshold, candidates=candidates,
+                              chunk=chunk, seed=eval_seed)
+        tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
+        target, timing = run_intervene(ck, cfg, out, tag, progress=progress)
+    except _known_errors() as exc:
+        _fail(str(exc))
+    typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
+
+
+@app.command()
+def report(
+    dirs: Annotated[list[Path], typer.Argument(help="Folders holding result tables.")],
+    out: Annotated[Path | None, typer.Option(help="Where report.md and figures go; default the first folder.")] = None,
+) -> None:
+    """Aggregate stored result tables into the paper's tables (Markdown) and figures."""
+    try:
+        from slfm_cli.report import build_report
+
+        text = build_report(dirs, out or dirs[0])
+    except _known_errors() as exc:
+        _fail(str(exc))
+    typer.echo(text)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        sys.exit(130)

@@ -1,0 +1,239 @@
+"""Frozen run configuration, built from CLI options, a TOML file and a preset.
+
+Precedence (lowest first): dataclass defaults (the paper's appendix), the task's
+defaults, the preset, the TOML file, then explicit CLI options.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+METHODS = ("slfm", "slfm-nolift", "fm")
+ESTIMATORS = ("full", "sampled")
+
+
+class ConfigError(ValueError):
+    """An impossible or malformed configuration."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    n_handles: int = 4  # K
+    lift_dim: int = 0  # d_g; 0 means d_g = K
+    lift_scale: float = 1.0  # lambda
+    width: int = 256
+    depth: int = 6  # residual Mish layers of the encoder and of the field
+    head_depth: int = 2  # residual layers of the source-prior head
+    time_features: int = 8
+    sigma_min: float = 1e-3
+    # sigma_iso > 0 fixes every component's isotropic scale at sigma_iso (the paper's
+    # sigma_iso); 0 learns sigma_k(s) = sigma_min + softplus(.) with the mixture NLL.
+    sigma_iso: float = 0.0
+    n_steps: int = 10  # Euler steps
+    # "learned": the state-conditioned mixture of the paper. "fixed": the task supplies
+    # state-independent means/scale and uniform weights (the crossing diagnostic).
+    source: str = "learned"
+    fixed_means: tuple[tuple[float, ...], ...] = ()
+    fixed_sigma: float = 0.2
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    alpha: float = 0.25  # responsibility floor
+    w_src: float = 1.0  # mixture NLL weight
+    beta: float = 0.3  # anchor weight
+    balance: float = 0.01  # b_w, source-balance weight
+    estimator: str = "full"  # "full": sum over all K handles; "sampled": one handle ~ gamma
+    # "posterior": r_k from the mixture; "labels": the dataset's handle labels (diagnostic)
+    coupling: str = "posterior"
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    obs_history: int = 1
+    action_chunk: int = 1
+    execute_steps: int = 1  # chunk steps executed open-loop per policy call
+    normalize_obs: bool = True
+    normalize_actions: bool = True
+    n_samples: int = 4096  # generated tasks only
+    variant: str = "default"  # task variant
+    resimulate: bool = True  # avoiding: actual positions re-simulated through our physics
+    source: str = "real"  # avoiding: "real" (D3IL pickles) or "scripted"
+    n_demos: int = 96  # scripted demonstrator only
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 2000
+    batch_size: int = 1024
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    checkpoint_every: int = 100  # epochs
+    device: str = "cpu"
+    threads: int = 0  # torch intra-op threads; 0 = torch default
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    task: str = "crossing"
+    method: str = "slfm"
+    seed: int = 0
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    @property
+    def lift_dim(self) -> int:
+        if self.method != "slfm":
+            return 0
+        return self.model.lift_dim or self.model.n_handles
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {},
+    # Lighter networks and the one-handle estimator: about K times less field work per step.
+    "cpu": {
+        "model": {"width": 256, "depth": 3, "head_depth": 1},
+        "loss": {"estimator": "sampled"},
+        "train": {"epochs": 600, "batch_size": 512},
+    },
+}
+
+_SECTIONS = {"model": ModelConfig, "loss": LossConfig, "data": DataConfig, "train": TrainConfig}
+
+
+def _merge(base: dict, update: dict, where: str) -> dict:
+    out = dict(base)
+    for key, value in update.items():
+        if key not in base:
+            raise ConfigError(f"unknown config key '{where}{key}'")
+        if isinstance(base[key], dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key '{where}{key}' must be a table")
+            out[key] = _merge(base[key], value, f"{where}{key}.")
+        else:
+            out[key] = value
+    return out
+
+
+def _tuplify(value):
+    if isinstance(value, list):
+        return tuple(_tuplify(v) for v in value)
+    return value
+
+
+def _check_type(where: str, default, value):
+    """The value cast to the default's type, or a ConfigError."""
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        ok = isinstance(value, str)
+    else:
+        ok = isinstance(value, tuple | list)
+    if not ok:
+        raise ConfigError(f"config key '{where}' must be of type {type(default).__name__}, got {value!r}")
+    return value
+
+
+def from_dict(d: dict[str, Any]) -> RunConfig:
+    base = RunConfig().to_dict()
+    merged = _merge(base, d, "")
+    for name in _SECTIONS:
+        for key, value in merged[name].items():
+            merged[name][key] = _check_type(f"{name}.{key}", base[name][key], value)
+    for key in ("task", "method", "seed"):
+        merged[key] = _check_type(key, base[key], merged[key])
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        values = {k: _tuplify(v) for k, v in merged[name].items()}
+        try:
+            sections[name] = cls(**values)
+        except TypeError as exc:
+            raise ConfigError(f"bad [{name}] section: {exc}") from None
+    top = {k: v for k, v in merged.items() if k not in _SECTIONS}
+    cfg = RunConfig(**top, **sections)
+    validate(cfg)
+    return cfg
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    try:
+        with open(path, "rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+
+
+def build(
+    task: str,
+    method: str,
+    seed: int,
+    task_defaults: dict[str, Any],
+    preset: str | None = None,
+    toml: dict[str, Any] | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> RunConfig:
+    """Layer defaults, task defaults, preset, TOML and CLI overrides into one RunConfig."""
+    if preset is not None and preset not in PRESETS:
+        raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
+    d = RunConfig().to_dict()
+    d = _merge(d, {"task": task, "method": method, "seed": seed}, "")
+    d = _merge(d, task_defaults, "")
+    if preset:
+        d = _merge(d, PRESETS[preset], "")
+    if toml:
+        d = _merge(d, toml, "")
+    if overrides:
+        d = _merge(d, overrides, "")
+    return from_dict(d)
+
+
+def validate(cfg: RunConfig) -> None:
+    m, loss, data, train = cfg.model, cfg.loss, cfg.data, cfg.train
+    checks = [
+        (cfg.method in METHODS, f"unknown method '{cfg.method}' (choose from {', '.join(METHODS)})"),
+        (m.n_handles >= 1, "model.n_handles must be >= 1"),
+        (m.lift_dim == 0 or m.lift_dim >= m.n_handles, "model.lift_dim must be 0 (= K) or >= n_handles"),
+        (m.lift_scale > 0, "model.lift_scale must be > 0"),
+        (m.width >= 1 and m.depth >= 1 and m.head_depth >= 0, "model width/depth must be positive"),
+        (m.n_steps >= 1, "model.n_steps must be >= 1"),
+        (m.source in ("learned", "fixed"), "model.source must be 'learned' or 'fixed'"),
+        (m.source != "fixed" or len(m.fixed_means) == m.n_handles,
+         "model.fixed_means needs one mean per handle"),
+        (0.0 <= loss.alpha <= 1.0, "loss.alpha must lie in [0, 1]"),
+        (loss.estimator in ESTIMATORS, f"loss.estimator must be one of {ESTIMATORS}"),
+        (loss.coupling in ("posterior", "labels"), "loss.coupling must be 'posterior' or 'labels'"),
+        (min(loss.w_src, loss.beta, loss.balance) >= 0, "loss weights must be >= 0"),
+        (data.obs_history >= 1 and data.action_chunk >= 1, "data.obs_history/action_chunk must be >= 1"),
+        (1 <= data.execute_steps <= data.action_chunk, "data.execute_steps must lie in [1, action_chunk]"),
+        (train.epochs >= 1 and train.batch_size >= 1, "train.epochs/batch_size must be >= 1"),
+        (train.lr > 0, "train.lr must be > 0"),
+        (train.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
+        (data.n_samples >= 1 and data.n_demos >= 1, "data.n_samples and data.n_demos must be >= 1"),
+        (m.sigma_iso >= 0 and m.sigma_min > 0, "model.sigma_iso must be >= 0 and sigma_min > 0"),
+        (m.source != "fixed" or m.fixed_sigma > 0, "model.fixed_sigma must be > 0"),
+        (train.device in ("cpu", "cuda"), "train.device must be 'cpu' or 'cuda'"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise ConfigError(message)

@@ -1,0 +1,73 @@
+"""Demonstrations to training pairs: observation history, action chunks, z-score normaliser."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+class DataError(ValueError):
+    """Malformed or missing demonstration data."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    obs: np.ndarray  # (T, obs_dim)
+    actions: np.ndarray  # (T, act_dim)
+
+
+@dataclass(frozen=True)
+class Dataset:
+    obs: np.ndarray  # (N, obs_history * obs_dim), oldest frame first
+    actions: np.ndarray  # (N, action_chunk * act_dim), first action first
+    labels: np.ndarray | None = None  # (N,) handle labels for the 'labels' coupling
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+
+def history_window(frames: np.ndarray, t: int, n: int) -> np.ndarray:
+    """Frames t-n+1..t, the first frame repeated before the episode starts."""
+    idx = np.clip(np.arange(t - n + 1, t + 1), 0, None)
+    return frames[idx].reshape(-1)
+
+
+def episodes_to_dataset(episodes: list[Episode], obs_history: int, action_chunk: int) -> Dataset:
+    """One pair per step; a chunk running past the end is padded with zero (hold) actions."""
+    obs, acts = [], []
+    for ep in episodes:
+        T = ep.obs.shape[0]
+        padded = np.concatenate([ep.actions, np.zeros((action_chunk, ep.actions.shape[1]))])
+        for t in range(T):
+            obs.append(history_window(ep.obs, t, obs_history))
+            acts.append(padded[t : t + action_chunk].reshape(-1))
+    if not obs:
+        raise DataError("no demonstration steps to train on")
+    return Dataset(obs=np.asarray(obs, dtype=np.float64), actions=np.asarray(acts, dtype=np.float64))
+
+
+@dataclass(frozen=True)
+class Normalizer:
+    """Per-dimension z-score; dimensions with (near) zero spread keep unit scale."""
+
+    mean: np.ndarray
+    std: np.ndarray
+
+    @classmethod
+    def fit(cls, x: np.ndarray, enabled: bool = True) -> Normalizer:
+        if not enabled:
+            return cls(np.zeros(x.shape[1]), np.ones(x.shape[1]))
+        std = x.std(0)
+        return cls(x.mean(0), np.where(std < 1e-6, 1.0, std))
+
+    def encode(self, x):
+        if isinstance(x, torch.Tensor):
+            return (x - torch.as_tensor(self.mean, dtype=x.dtype)) / torch.as_tensor(self.std, dtype=x.dtype)
+        return (x - self.mean) / self.std
+
+    def decode(self, x):
+        if isinstance(x, torch.Tensor):
+            return x * torch.as_tensor(self.std, dtype=x.dtype) + torch.as_tensor(self.mean, dtype=x.dtype)
+        return x * self.std + self.mean

@@ -1,0 +1,268 @@
+"""Flow-matching policies over a (possibly lifted) source: SL-FM and its variants.
+
+Notation follows the paper. Actions `a` (flattened chunks, normalised) live in R^{d_a};
+SL-FM lifts handle-k sources to `xbar0_k = [x0a_k, lambda * tau_k(s)]`, keeps targets at
+`xbar1 = [a, 0]`, follows the linear path `xbar_t = (1-t) xbar0 + t xbar1` with target
+velocity `ubar = xbar1 - xbar0`, and trains one field `v(xbar_t, t, s)` that never sees
+the handle. Each variant overrides one piece: the source (`source`), or the lift size.
+
+Nothing here draws random numbers: every sampler and loss takes its noise, uniforms
+and times from the caller, who draws them from `slfm_cli.rng` streams.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .config import RunConfig
+from .nets import ResidualMLP, time_features
+
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass
+class SourceParams:
+    """State-conditioned source mixture for a batch: shapes (B,K), (B,K,d_a), (B,K), (B,K,d_g)."""
+
+    logits: torch.Tensor
+    mu: torch.Tensor
+    sigma: torch.Tensor
+    tau: torch.Tensor
+
+    @property
+    def log_pi(self) -> torch.Tensor:
+        return torch.log_softmax(self.logits, dim=-1)
+
+
+@dataclass
+class LossOutput:
+    total: torch.Tensor
+    parts: dict[str, torch.Tensor]
+
+
+@dataclass
+class TrainDraws:
+    """The random numbers one training step consumes (all supplied by the caller)."""
+
+    eps: torch.Tensor  # (B, K, d_a) source noise, one per handle
+    t: torch.Tensor  # (B, K) path times in [0, 1]
+    handle_u: torch.Tensor  # (B,) uniforms for the one-handle estimator
+
+
+@dataclass
+class SampleOutput:
+    action: torch.Tensor  # (B, d_a) terminal action component
+    handle: torch.Tensor  # (B,) long
+    source: torch.Tensor  # (B, d_a + d_g) lifted starting point
+    probs: torch.Tensor  # (B, K) pi(.|s), the free-sampling handle distribution
+    path: torch.Tensor | None  # (n_steps + 1, B, d_a + d_g) when requested
+
+
+def mixture_log_prob(a: torch.Tensor, src: SourceParams) -> torch.Tensor:
+    """log pi_k + log N(a; mu_k, sigma_k^2 I), shape (B, K)."""
+    d_a = a.shape[-1]
+    sq = ((a[:, None, :] - src.mu) ** 2).sum(-1)
+    log_norm = -0.5 * sq / src.sigma**2 - d_a * torch.log(src.sigma) - 0.5 * d_a * LOG_2PI
+    return src.log_pi + log_norm
+
+
+def responsibilities(a: torch.Tensor, src: SourceParams) -> torch.Tensor:
+    """r_k(s, a), computed in log space; rows sum to one."""
+    return torch.softmax(mixture_log_prob(a, src), dim=-1)
+
+
+def floor_weights(r: torch.Tensor, alpha: float) -> torch.Tensor:
+    """gamma_k = (1 - alpha) r_k + alpha / K, under stop-gradient."""
+    return ((1.0 - alpha) * r + alpha / r.shape[-1]).detach()
+
+
+def inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Category index with P(k) = probs[:, k] from uniforms u in (0, 1)."""
+    cdf = torch.cumsum(probs, dim=-1)
+    idx = (u[:, None] > cdf).sum(-1)
+    return idx.clamp(max=probs.shape[-1] - 1)
+
+
+def source_balance(log_pi: torch.Tensor) -> torch.Tensor:
+    """KL(mean_s pi(.|s) || uniform): zero when the batch uses every handle equally."""
+    pbar = log_pi.exp().mean(0)
+    k = pbar.shape[-1]
+    return (pbar * (torch.log(pbar.clamp_min(1e-12)) + math.log(k))).sum()
+
+
+class FlowPolicy(nn.Module):
+    """Base: a state encoder and one shared field v(x, t, s) over R^{d_a + d_g}."""
+
+    has_handles = True
+
+    def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int):
+        super().__init__()
+        m = cfg.model
+        self.cfg = cfg
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+        self.n_handles = self.handle_count(cfg)
+        self.lift_dim = cfg.lift_dim
+        self.encoder = ResidualMLP(obs_dim, m.width, m.width, m.depth)
+        d_x = act_dim + self.lift_dim
+        self.field = ResidualMLP(d_x + 1 + 2 * m.time_features + m.width, d_x, m.width, m.depth)
+
+    @staticmethod
+    def handle_count(cfg: RunConfig) -> int:
+        return cfg.model.n_handles
+
+    # --- pieces a variant overrides -------------------------------------------------
+    def source(self, h: torch.Tensor) -> SourceParams:
+        raise NotImplementedError
+
+    # --- shared machinery -----------------------------------------------------------
+    def velocity(self, x: torch.Tensor, t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
+        """The shared field; its inputs carry no handle."""
+        feats = time_features(t, self.cfg.model.time_features)
+        return self.field(torch.cat([x, feats, h], dim=-1))
+
+    def lift(self, x0a: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """[x0a, lambda * tau]; with d_g = 0 the lift is empty."""
+        return torch.cat([x0a, self.cfg.model.lift_scale * tau], dim=-1)
+
+    def loss(self, obs: torch.Tensor, a: torch.Tensor, draws: TrainDraws,
+             labels: torch.Tensor | None = None) -> LossOutput:
+        cfg = self.cfg.loss
+        h = self.encoder(obs)
+        src = self.source(h)
+        B, K = src.logits.shape
+        parts: dict[str, torch.Tensor] = {}
+        log_joint = mixture_log_prob(a, src)
+        if cfg.coupling == "labels" and self.has_handles:
+            if labels is None:
+                raise ValueError("coupling 'labels' needs per-sample handle labels")
+            r = F.one_hot(labels, K).to(a.dtype)
+        else:
+            r = torch.softmax(log_joint, dim=-1)
+        gamma = floor_weights(r, cfg.alpha)
+        x0a = src.mu + src.sigma[..., None] * draws.eps[:, :K]  # (B, K, d_a)
+        xbar0 = self.lift(x0a, src.tau)
+        xbar1 = torch.cat([a, a.new_zeros(B, self.lift_dim)], dim=-1)[:, None, :].expand_as(xbar0)
+        if cfg.estimator == "sampled" and K > 1:
+            # One handle per sample drawn from gamma: unbiased for the floor-weighted sum.
+            k = inverse_cdf(gamma, draws.handle_u)
+            rows = torch.arange(B, device=a.device)
+            xbar0, xbar1 = xbar0[rows, k][:, None], xbar1[rows, k][:, None]
+            t = draws.t[rows, k][:, None]
+            w = torch.ones(B, 1, dtype=a.dtype, device=a.device)
+        else:
+            t = draws.t[:, :K]
+            w = gamma
+        xt = (1 - t[..., None]) * xbar0 + t[..., None] * xbar1
+        u = xbar1 - xbar0
+        n = xt.shape[1]
+        v = self.velocity(xt.reshape(B * n, -1), t.reshape(B * n), h.repeat_interleave(n, 0))
+        sq_err = ((v.reshape(B, n, -1) - u) ** 2).sum(-1)
+        parts["fm"] = (w * sq_err).sum(-1).mean()
+        total = parts["fm"]
+        if self.cfg.model.source == "learned" and self.has_handles:
+            parts["src"] = -torch.logsumexp(log_joint, dim=-1).mean()
+            total = total + cfg.w_src * parts["src"]
+            if K > 1:
+                parts["balance"] = source_balance(src.log_pi)
+                total = total + cfg.balance * parts["balance"]
+        if self.lift_dim:
+            anchors = self.anchors.to(src.tau.dtype)
+            parts["anchor"] = ((src.tau - anchors) ** 2).sum(-1).sum(-1).mean()
+            total = total + cfg.beta * parts["anchor"]
+        parts["r_max"] = r.max(-1).values.mean().detach()
+        parts["total"] = total
+        return LossOutput(total=total, parts=parts)
+
+    @torch.no_grad()
+    def sample(self, obs: torch.Tensor, handle_u: torch.Tensor, eps: torch.Tensor,
+               handle: torch.Tensor | None = None, return_path: bool = False) -> SampleOutput:
+        """Integrate the field from a source point built from the caller's draws.
+
+        `handle[i] >= 0` forces z = handle[i]; -1 (or `handle=None`) draws z from pi(.|s)
+        by the inverse CDF of `handle_u[i]`. `eps` is the (B, d_a) source noise.
+        """
+        h = self.encoder(obs)
+        src = self.source(h)
+        B = obs.shape[0]
+        probs = src.log_pi.exp()
+        z = inverse_cdf(probs, handle_u)
+        if handle is not None:
+            if int(handle.max()) >= self.n_handles or int(handle.min()) < -1:
+                raise ValueError(f"handle out of range: must lie in [-1, {self.n_handles - 1}] (K={self.n_handles})")
+            z = torch.where(handle >= 0, handle, z)
+        rows = torch.arange(B, device=obs.device)
+        x0a = src.mu[rows, z] + src.sigma[rows, z][:, None] * eps
+        x = self.lift(x0a, src.tau[rows, z])
+        x_start = x
+        n = self.cfg.model.n_steps
+        path = [x] if return_path else None
+        for i in range(n):
+            t = torch.full((B,), i / n, dtype=x.dtype, device=x.device)
+            x = x + self.velocity(x, t, h) / n
+            if path is not None:
+                path.append(x)
+        return SampleOutput(action=x[:, : self.act_dim], handle=z, source=x_start, probs=probs,
+                            path=torch.stack(path) if path is not None else None)
+
+
+class SLFMPolicy(FlowPolicy):
+    """State-conditioned Gaussian-mixture source with orthogonal lift (the paper's method)."""
+
+    def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int):
+        super().__init__(cfg, obs_dim, act_dim)
+        m, K = cfg.model, self.n_handles
+        self.register_buffer("anchors", torch.eye(max(self.lift_dim, K))[:K, : self.lift_dim])
+        self.head = ResidualMLP(m.width, K * (1 + act_dim + 1 + self.lift_dim), m.width, m.head_depth)
+        if m.source == "fixed":
+            self.register_buffer("fixed_means", torch.tensor(m.fixed_means, dtype=torch.float32))
+
+    def source(self, h: torch.Tensor) -> SourceParams:
+        B, K, d_a, d_g = h.shape[0], self.n_handles, self.act_dim, self.lift_dim
+        out = self.head(h)
+        logits, mu, raw_sigma, tau = torch.split(out, [K, K * d_a, K, K * d_g], dim=-1)
+        tau = tau.reshape(B, K, d_g)
+        if self.cfg.model.source == "fixed":
+            return SourceParams(
+                logits=torch.zeros(B, K, dtype=h.dtype, device=h.device),
+                mu=self.fixed_means.to(h.dtype)[None].expand(B, K, d_a),
+                sigma=torch.full((B, K), self.cfg.model.fixed_sigma, dtype=h.dtype, device=h.device),
+                tau=tau,
+            )
+        m = self.cfg.model
+        if m.sigma_iso > 0:
+            sigma = torch.full_like(raw_sigma, m.sigma_iso)
+        else:
+            sigma = m.sigma_min + F.softplus(raw_sigma)
+        return SourceParams(logits=logits, mu=mu.reshape(B, K, d_a), sigma=sigma, tau=tau)
+
+
+class FMPolicy(FlowPolicy):
+    """Standard conditional flow matching: one N(0, I) source, one field."""
+
+    has_handles = False
+
+    @staticmethod
+    def handle_count(cfg: RunConfig) -> int:
+        return 1
+
+    def source(self, h: torch.Tensor) -> SourceParams:
+        B = h.shape[0]
+        zeros = h.new_zeros
+        return SourceParams(logits=zeros(B, 1), mu=zeros(B, 1, self.act_dim),
+                            sigma=h.new_ones(B, 1), tau=zeros(B, 1, 0))
+
+
+POLICIES: dict[str, type[FlowPolicy]] = {
+    "slfm": SLFMPolicy,
+    "slfm-nolift": SLFMPolicy,  # RunConfig.lift_dim is 0 for every method but "slfm"
+    "fm": FMPolicy,
+}
+
+
+def build_policy(cfg: RunConfig, obs_dim: int, act_dim: int) -> FlowPolicy:
+    return POLICIES[cfg.method](cfg, obs_dim, act_dim)

@@ -1,0 +1,127 @@
+"""`slfm report`: every aggregate is computed here, from stored per-sample/per-episode tables."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pandas as pd
+
+from .tables import TableError, atomic_path, read_table, table_kind
+
+METHOD_ORDER = ["slfm", "slfm-nolift", "fm"]
+
+
+def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
+    """All slfm tables under `dirs`, concatenated by kind."""
+    found: dict[str, list[pd.DataFrame]] = {}
+    for d in dirs:
+        if not d.exists():
+            raise TableError(f"report: folder not found: {d}")
+        for path in sorted(d.rglob("*.parquet")):
+            kind = table_kind(path)
+            if kind is None or kind == "train_log":
+                continue
+            df, _ = read_table(path)
+            found.setdefault(kind, []).append(df)
+    if not found:
+        raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
+    return {k: pd.concat(v, ignore_index=True) for k, v in found.items()}
+
+
+def _ordered(methods) -> list[str]:
+    return sorted(methods, key=lambda m: (METHOD_ORDER.index(m) if m in METHOD_ORDER else 99, m))
+
+
+def _mean_spread(values: pd.Series, digits: int = 3) -> str:
+    v = values.dropna().to_numpy()
+    if len(v) == 0:
+        return "n/a"
+    if len(v) == 1:
+        return f"{v[0]:.{digits}f}"
+    return f"{v.mean():.{digits}f} ± {v.std(ddof=1):.{digits}f}"
+
+
+def crossing_section(samples: pd.DataFrame, paths: pd.DataFrame | None, out: Path) -> str:
+    from protocols.crossing_eval import crossing_metrics
+
+    rows = []
+    for (method, seed), g in samples.groupby(["method", "seed"]):
+        rows.append({"method": method, "seed": seed, **crossing_metrics(g)})
+    per_seed = pd.DataFrame(rows)
+    lines = ["## Crossing-flow diagnostic", "",
+             "Handle identity: share of forced-handle samples ending in that handle's coupled mode. "
+             "Composite rate: share of free samples whose start branch (nearest source centre) is coupled "
+             "to a mode other than the one they end in. Energy: energy distance between free samples and "
+             "target samples; the reference is the same distance between two independent target sets. "
+             "Mean ± s.d. over seeds. The paper reports no numbers for this diagnostic.", "",
+             "| Method | Seeds | Handle identity | Composite rate | Energy distance | Reference energy |",
+             "|---|---|---|---|---|---|"]
+    for method in _ordered(per_seed.method.unique()):
+        g = per_seed[per_seed.method == method]
+        lines.append(f"| {method} | {len(g)} | {_mean_spread(g.identity)} | {_mean_spread(g.composite)} | "
+                     f"{_mean_spread(g.energy, 4)} | {_mean_spread(g.energy_ref, 4)} |")
+    if paths is not None and len(paths):
+        figure = out / "crossing_paths.png"
+        crossing_figure(paths, figure)
+        lines += ["", f"![crossing paths]({figure.name})"]
+    return "\n".join(lines)
+
+
+def crossing_figure(paths: pd.DataFrame, target: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tasks import crossing
+
+    methods = _ordered(paths.method.unique())
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4.2), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax, method in zip(axes[0], methods, strict=False):
+        g = paths[(paths.method == method) & (paths.seed == paths[paths.method == method].seed.min())]
+        kind = "forced" if (g.kind == "forced").any() else "free"
+        g = g[(g.kind == kind) & (g.state == g.state.max())]
+        for (handle, _sample), p in g.groupby(["handle", "sample"]):
+            p = p.sort_values("step")
+            ax.plot(p.x, p.y, color=colours(max(int(handle), 0)) if kind == "forced" else "0.4",
+                    lw=0.7, alpha=0.6)
+        ax.scatter(crossing.SOURCES[:, 0], crossing.SOURCES[:, 1], marker="s", c="k", s=30, label="sources")
+        ax.scatter(crossing.TARGETS[:, 0], crossing.TARGETS[:, 1], marker="*", c="k", s=60, label="targets")
+        ax.set_title(f"{method} ({kind} paths, colour = handle)" if kind == "forced" else f"{method} (free)")
+        ax.set_xlim(-1.8, 1.8)
+        ax.set_ylim(-1.8, 1.8)
+        ax.set_aspect("equal")
+    fig.tight_layout()
+    tmp = atomic_path(target)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+        plt.close(fig)
+
+
+def build_report(dirs: list[Path], out: Path) -> str:
+    tables = collect(dirs)
+    sections = ["# slfm report"]
+    if "crossing_samples" in tables:
+        sections.append(crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out))
+    if "avoiding_episodes" in tables:
+        from .report_avoiding import avoiding_section
+
+        sections.append(avoiding_section(tables["avoiding_episodes"], tables.get("avoiding_steps"), out))
+    if "avoiding_interventions" in tables:
+        from .report_avoiding import intervention_section
+
+        sections.append(intervention_section(tables["avoiding_interventions"]))
+    text = "\n\n".join(sections).strip() + "\n"
+    target = out / "report.md"
+    tmp = atomic_path(target)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return text

@@ -1,0 +1,129 @@
+"""Training loop: AdamW over the policy's loss, periodic checkpoints, resumable."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from . import checkpoint, rng
+from .config import RunConfig
+from .data import Dataset, Normalizer
+from .policy import TrainDraws, build_policy
+from .tables import read_table, write_table
+
+LOG_FILE = "train_log.parquet"
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, incompatible resume)."""
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    epochs: int
+    seconds: float
+    final: dict[str, float]
+
+
+def step_draws(cfg: RunConfig, step: int, batch: int, n_handles: int, act_dim: int) -> TrainDraws:
+    """The noise, times and handle uniforms of one optimisation step, keyed by (seed, step)."""
+    rows = np.arange(batch)
+    eps = rng.normal(cfg.seed, rows, step, "train/source_noise", n_handles * act_dim)
+    t = rng.uniform(cfg.seed, rows, step, "train/time", n_handles)
+    u = rng.uniform(cfg.seed, rows, step, "train/handle", 1)[:, 0]
+    return TrainDraws(eps=torch.from_numpy(eps.reshape(batch, n_handles, act_dim)).float(),
+                      t=torch.from_numpy(t).float(), handle_u=torch.from_numpy(u).float())
+
+
+def epoch_order(cfg: RunConfig, epoch: int, n: int) -> np.ndarray:
+    return np.argsort(rng.uniform(cfg.seed, np.arange(n), epoch, "train/shuffle", 1)[:, 0], kind="stable")
+
+
+def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, progress: bool = True,
+          obs_dim: int | None = None) -> TrainResult:
+    if not np.isfinite(data.obs).all() or not np.isfinite(data.actions).all():
+        raise TrainingError("training data contains NaN or infinite values")
+    tc = cfg.train
+    if tc.threads:
+        torch.set_num_threads(tc.threads)
+    device = torch.device(tc.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("--device cuda requested but no CUDA device is available")
+    obs_norm = Normalizer.fit(data.obs, cfg.data.normalize_obs)
+    act_norm = Normalizer.fit(data.actions, cfg.data.normalize_actions)
+    obs = torch.from_numpy(obs_norm.encode(data.obs)).float().to(device)
+    act = torch.from_numpy(act_norm.encode(data.actions)).float().to(device)
+    labels = torch.from_numpy(data.labels).to(device) if data.labels is not None else None
+    # weights are initialised from a generator seeded by the run seed, never the global one
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        policy = build_policy(cfg, obs.shape[1], act.shape[1])
+    policy.to(device)
+    optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    start_epoch, log_rows = 0, []
+    if resume:
+        state = checkpoint.load_train_state(out_dir)
+        if state is not None:
+            ck = checkpoint.load(out_dir, expect_task=cfg.task)
+            if replace(ck.cfg, train=cfg.train) != cfg or ck.cfg.train.batch_size != tc.batch_size:
+                raise TrainingError(f"--resume: the checkpoint in {out_dir} was made with a different config")
+            policy.load_state_dict(ck.policy.state_dict())
+            optimizer.load_state_dict(state["optimizer"])
+            start_epoch = int(state["epoch"])
+            if start_epoch != ck.epoch:
+                raise TrainingError(f"--resume: {out_dir} holds weights of epoch {ck.epoch} but optimizer "
+                                    f"state of epoch {start_epoch}")
+            if (out_dir / LOG_FILE).exists():
+                log_rows = read_table(out_dir / LOG_FILE)[0].to_dict("records")[:start_epoch]
+    n = len(data)
+    batch = min(tc.batch_size, n)
+    steps_per_epoch = math.ceil(n / batch)
+    t0 = time.perf_counter()
+    parts_mean: dict[str, float] = {}
+    bar = _progress(progress)
+    with bar:
+        task_id = bar.add_task(f"{cfg.method} on {cfg.task}", total=tc.epochs, completed=start_epoch, info="")
+        for epoch in range(start_epoch, tc.epochs):
+            order = torch.from_numpy(epoch_order(cfg, epoch, n)).to(device)
+            sums: dict[str, float] = {}
+            for i in range(steps_per_epoch):
+                idx = order[i * batch : (i + 1) * batch]
+                draws = step_draws(cfg, epoch * steps_per_epoch + i, idx.shape[0], policy.n_handles,
+                                   act.shape[1])
+                draws = TrainDraws(eps=draws.eps.to(device), t=draws.t.to(device),
+                                   handle_u=draws.handle_u.to(device))
+                out = policy.loss(obs[idx], act[idx], draws, labels[idx] if labels is not None else None)
+                if not torch.isfinite(out.total):
+                    raise TrainingError(f"loss became non-finite at epoch {epoch + 1}")
+                optimizer.zero_grad(set_to_none=True)
+                out.total.backward()
+                if tc.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
+                optimizer.step()
+                for k, v in out.parts.items():
+                    sums[k] = sums.get(k, 0.0) + float(v.detach())
+            parts_mean = {k: v / steps_per_epoch for k, v in sums.items()}
+            log_rows.append({"epoch": epoch + 1, **parts_mean})
+            info = " ".join(f"{k}={v:.3f}" for k, v in parts_mean.items())
+            bar.update(task_id, advance=1, info=info)
+            last = epoch + 1 == tc.epochs
+            if last or (epoch + 1) % tc.checkpoint_every == 0:
+                policy.cpu()
+                checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer)
+                policy.to(device)
+                write_table(pd.DataFrame(log_rows), out_dir / LOG_FILE, "train_log", cfg.to_dict())
+    return TrainResult(out_dir=out_dir, epochs=tc.epochs, seconds=time.perf_counter() - t0, final=parts_mean)
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                    TimeElapsedColumn(), TextColumn("{task.fields[info]}"), disable=not enabled)

@@ -1,0 +1,33 @@
+"""The Avoiding task as the training harness sees it: demonstrations -> training pairs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from slfm_cli.config import ConfigError, RunConfig
+from slfm_cli.data import Dataset, Episode, episodes_to_dataset
+
+
+class AvoidingTask:
+    name = "avoiding"
+    obs_dim = 4  # [des_x, des_y, c_x, c_y]
+    act_dim = 2  # change of the commanded position
+
+    def defaults(self) -> dict[str, Any]:
+        # A 3-frame history consistent with the simulator (re-simulated actual positions)
+        # is what gave route diversity in early runs; 4-step chunks executed open-loop.
+        return {"data": {"obs_history": 3, "action_chunk": 4, "execute_steps": 4, "resimulate": True}}
+
+    def demos(self, cfg: RunConfig, data_root: Path | None):
+        from tasks.avoiding_data import avoiding_data_dir, load_avoiding_demos, scripted_demos
+
+        if cfg.data.source == "scripted":
+            return scripted_demos(cfg.data.n_demos, cfg.seed)
+        if cfg.data.source != "real":
+            raise ConfigError(f"unknown avoiding data source '{cfg.data.source}' (real | scripted)")
+        return load_avoiding_demos(avoiding_data_dir(data_root), resimulate=cfg.data.resimulate)
+
+    def dataset(self, cfg: RunConfig, data_root: Path | None) -> Dataset:
+        episodes = [Episode(obs=d.obs, actions=d.actions) for d in self.demos(cfg, data_root)]
+        return episodes_to_dataset(episodes, cfg.data.obs_history, cfg.data.action_chunk)

@@ -1,0 +1,21 @@
+"""The task interface every benchmark implements, and the registry of tasks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Protocol
+
+from slfm_cli.config import RunConfig
+from slfm_cli.data import Dataset
+
+
+class Task(Protocol):
+    name: str
+    obs_dim: int  # one observation frame
+    act_dim: int  # one action
+
+    def defaults(self) -> dict[str, Any]:
+        """Config overrides (same nesting as RunConfig) that this task trains with by default."""
+
+    def dataset(self, cfg: RunConfig, data_root: Path | None) -> Dataset:
+        """Training pairs built with cfg.data's history and chunking (un-normalised)."""

@@ -1,0 +1,126 @@
+"""Run configuration: layering, validation, immutability, round trips."""
+
+import dataclasses
+import json
+
+import pytest
+
+from slfm_cli import config
+from slfm_cli.config import PRESETS, ConfigError, RunConfig
+from tasks.crossing import CrossingTask
+
+DEFAULTS = CrossingTask().defaults()
+
+
+def build(**kw):
+    args = {"task": "crossing", "method": "slfm", "seed": 0, "task_defaults": DEFAULTS}
+    args.update(kw)
+    return config.build(**args)
+
+
+def test_layering_precedence():
+    base = build()
+    assert base.model.width == 128 and base.model.source == "fixed" and base.loss.alpha == 0.0  # task
+    assert base.model.n_steps == RunConfig().model.n_steps  # dataclass default
+    cpu = build(preset="cpu")
+    assert cpu.model.depth == 3 and cpu.model.width == 256 and cpu.model.head_depth == 1
+    assert cpu.loss.estimator == "sampled" and cpu.train.epochs == 600 and cpu.train.batch_size == 512
+    assert build(preset="paper") == base
+    # TOML beats the preset; CLI overrides beat TOML
+    toml = {"model": {"width": 32}, "train": {"epochs": 7}}
+    t = build(preset="cpu", toml=toml)
+    assert t.model.width == 32 and t.train.epochs == 7 and t.loss.estimator == "sampled"
+    o = build(preset="cpu", toml=toml, overrides={"model": {"width": 8}})
+    assert o.model.width == 8 and o.train.epochs == 7
+    assert build(seed=5, method="fm").seed == 5
+
+
+def test_toml_file(tmp_path):
+    path = tmp_path / "c.toml"
+    path.write_text('seed = 3\n[model]\nwidth = 24\nfixed_means = [[0.0, 1.0], [2.0, 3.0]]\n'
+                    '[loss]\nestimator = "sampled"\n')
+    cfg = build(toml=config.load_toml(path))
+    assert cfg.seed == 3 and cfg.model.width == 24 and cfg.loss.estimator == "sampled"
+    assert cfg.model.fixed_means == ((0.0, 1.0), (2.0, 3.0))  # lists become hashable tuples
+    hash(cfg)
+    with pytest.raises(ConfigError, match="not found"):
+        config.load_toml(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[model\nwidth = ")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        config.load_toml(bad)
+
+
+@pytest.mark.parametrize("layer", [
+    {"overrides": {"model": {"widht": 3}}},
+    {"toml": {"nosuch": 1}},
+    {"toml": {"train": {"epochs": 2, "speed": 1}}},
+    {"overrides": {"model": 3}},
+])
+def test_unknown_or_misplaced_keys(layer):
+    with pytest.raises(ConfigError):
+        build(**layer)
+
+
+@pytest.mark.parametrize("overrides,match", [
+    ({"loss": {"alpha": 2.0}}, "alpha"),
+    ({"loss": {"alpha": -0.1}}, "alpha"),
+    ({"data": {"action_chunk": 2, "execute_steps": 3}}, "execute_steps"),
+    ({"data": {"execute_steps": 0}}, "execute_steps"),
+    ({"loss": {"estimator": "one"}}, "estimator"),
+    ({"loss": {"coupling": "oracle"}}, "coupling"),
+    ({"model": {"n_handles": 3}}, "fixed_means"),
+    ({"model": {"lift_dim": 1}}, "lift_dim"),
+    ({"model": {"lift_scale": 0.0}}, "lift_scale"),
+    ({"model": {"source": "magic"}}, "source"),
+    ({"train": {"lr": 0.0}}, "lr"),
+    ({"train": {"device": "tpu"}}, "device"),
+    ({"train": {"epochs": 0}}, "epochs"),
+])
+def test_impossible_values(overrides, match):
+    with pytest.raises(ConfigError, match=match):
+        build(overrides=overrides)
+
+
+def test_unknown_method_and_preset():
+    with pytest.raises(ConfigError, match="unknown method 'flow'"):
+        build(method="flow")
+    with pytest.raises(ConfigError, match="unknown preset 'gpu'"):
+        build(preset="gpu")
+
+
+def test_frozen():
+    cfg = build()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.seed = 1
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.model.width = 1
+
+
+@pytest.mark.parametrize("method", config.METHODS)
+def test_dict_and_json_round_trip(method):
+    cfg = build(method=method, preset="cpu", overrides={"model": {"width": 8}, "seed": 9})
+    assert config.from_dict(cfg.to_dict()) == cfg
+    assert config.from_dict(json.loads(cfg.to_json())) == cfg
+    assert json.loads(cfg.to_json())["model"]["width"] == 8
+    assert cfg.lift_dim == (2 if method == "slfm" else 0)
+
+
+def test_wrong_type_is_config_error():
+    with pytest.raises(ConfigError):
+        build(overrides={"model": {"width": "abc"}})
+
+
+def test_checkpoint_every_zero_is_rejected():
+    with pytest.raises(ConfigError):
+        build(overrides={"train": {"checkpoint_every": 0}})
+
+
+def test_zero_samples_is_rejected():
+    with pytest.raises(ConfigError):
+        build(overrides={"data": {"n_samples": 0}})
+
+
+def test_presets_only_name_real_keys():
+    for name in PRESETS:
+        build(preset=name)

@@ -1,0 +1,72 @@
+import os
+import pickle
+
+import numpy as np
+import pytest
+
+from slfm_cli.safe_pickle import UnsafePickleError, load_numpy_pickle
+
+
+class _RunsShellOnLoad:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+class PlainRecord:
+    def __init__(self):
+        self.value = 3
+
+
+def _write(path, obj, protocol=pickle.HIGHEST_PROTOCOL):
+    path.write_bytes(pickle.dumps(obj, protocol=protocol))
+    return path
+
+
+def test_malicious_reduce_is_refused_and_never_runs(tmp_path):
+    marker = tmp_path / "marker"
+    path = _write(tmp_path / "evil.pkl", {"robot": _RunsShellOnLoad(marker)})
+    with pytest.raises(UnsafePickleError, match=r"evil\.pkl.*(posix|os)\.system"):
+        load_numpy_pickle(path)
+    assert not marker.exists()
+
+
+def test_custom_class_instance_is_refused(tmp_path):
+    path = _write(tmp_path / "object.pkl", [PlainRecord()])
+    with pytest.raises(UnsafePickleError, match="PlainRecord"):
+        load_numpy_pickle(path)
+
+
+def test_object_array_elements_are_checked(tmp_path):
+    path = _write(tmp_path / "objects.pkl", np.array([PlainRecord()], dtype=object))
+    with pytest.raises(UnsafePickleError):
+        load_numpy_pickle(path)
+
+
+@pytest.mark.parametrize("protocol", range(pickle.HIGHEST_PROTOCOL + 1))
+def test_numpy_containers_round_trip(tmp_path, protocol):
+    obj = {
+        "robot": {
+            "c_pos": np.arange(12.0).reshape(4, 3),
+            "sim_step": np.arange(4, dtype=np.int64),
+            "mask": np.array([True, False]),
+            "f32": np.ones((2, 2), dtype=np.float32),
+            "scalar": np.float64(1.5),
+        },
+        "meta": ["text", 7, (1.0, None)],
+    }
+    loaded = load_numpy_pickle(_write(tmp_path / "ok.pkl", obj, protocol))
+    for key, value in obj["robot"].items():
+        np.testing.assert_array_equal(loaded["robot"][key], value)
+        assert np.asarray(loaded["robot"][key]).dtype == np.asarray(value).dtype
+    assert loaded["meta"] == obj["meta"]
+
+
+def test_error_is_a_value_error_with_one_line_message(tmp_path):
+    path = _write(tmp_path / "evil.pkl", PlainRecord())
+    with pytest.raises(ValueError) as info:
+        load_numpy_pickle(path)
+    assert "\n" not in str(info.value)
+    assert str(path) in str(info.value)
