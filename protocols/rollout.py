@@ -17,6 +17,7 @@ import torch
 
 from slfm_cli import rng
 from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.policy import sample_rows
 from tasks.avoiding import AvoidingEnv, AvoidingState
 
 NOISE = "policy/source_noise"
@@ -125,8 +126,8 @@ class Rollouts:
                 eps[sel] = rng.normal(self.seed, ep[sel], call[sel], f"{NOISE}/branch{b}", policy.act_dim)
             forced = torch.from_numpy(np.where(inside, intervention.handle[rows], -1).astype(np.int64))
         obs = ck.obs_norm.encode(state.history[rows].reshape(len(rows), -1))
-        out = policy.sample(torch.from_numpy(obs).float(), torch.from_numpy(u).float(),
-                            torch.from_numpy(eps).float(), handle=forced)
+        out = sample_rows(policy, torch.from_numpy(obs).float(), torch.from_numpy(u).float(),
+                          torch.from_numpy(eps).float(), handle=forced)
         action = ck.act_norm.decode(out.action.double().numpy())
         state.chunk[rows] = action.reshape(len(rows), self.action_chunk, 2)
         state.chunk_pos[rows] = 0

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-METHODS = ("slfm", "slfm-nolift", "fm")
+METHODS = ("slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling", "z-field")
 ESTIMATORS = ("full", "sampled")
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -96,9 +97,17 @@ def source_balance(log_pi: torch.Tensor) -> torch.Tensor:
 
 
 class FlowPolicy(nn.Module):
-    """Base: a state encoder and one shared field v(x, t, s) over R^{d_a + d_g}."""
+    """Base: a state encoder and one shared field v(x, t, s) over R^{d_a + d_g}.
+
+    Class attributes say which pieces a variant has: selectable handles (the protocol can
+    force z), a state-conditioned source trained by the mixture NLL, a responsibility
+    floor (hard-paired variants have none).
+    """
 
     has_handles = True
+    learns_source = True
+    uses_floor = True
+    uses_fixed_source = False  # honours model.source = "fixed" (the crossing diagnostic)
 
     def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int):
         super().__init__()
@@ -109,7 +118,8 @@ class FlowPolicy(nn.Module):
         self.lift_dim = cfg.lift_dim
         self.encoder = ResidualMLP(obs_dim, m.width, m.width, m.depth)
         d_x = act_dim + self.lift_dim
-        self.field = ResidualMLP(d_x + 1 + 2 * m.time_features + m.width, d_x, m.width, m.depth)
+        d_cond = m.width + self.condition_extra_dim()
+        self.field = ResidualMLP(d_x + 1 + 2 * m.time_features + d_cond, d_x, m.width, m.depth)
 
     @staticmethod
     def handle_count(cfg: RunConfig) -> int:
@@ -118,6 +128,26 @@ class FlowPolicy(nn.Module):
     # --- pieces a variant overrides -------------------------------------------------
     def source(self, h: torch.Tensor) -> SourceParams:
         raise NotImplementedError
+
+    def condition_extra_dim(self) -> int:
+        return 0
+
+    @property
+    def source_is_fixed(self) -> bool:
+        return self.uses_fixed_source and self.cfg.model.source == "fixed"
+
+    def field_condition(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """What the field is conditioned on besides (x, t): the state embedding only."""
+        del z
+        return h
+
+    def coupling(self, a: torch.Tensor, log_joint: torch.Tensor) -> torch.Tensor:
+        """Training assignment r_k(s, a): the mixture posterior."""
+        del a
+        return torch.softmax(log_joint, dim=-1)
+
+    def fit_source(self, actions: torch.Tensor, seed: int) -> None:
+        """Fit a data-dependent global source before training (global-source variants)."""
 
     # --- shared machinery -----------------------------------------------------------
     def velocity(self, x: torch.Tensor, t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
@@ -137,13 +167,13 @@ class FlowPolicy(nn.Module):
         B, K = src.logits.shape
         parts: dict[str, torch.Tensor] = {}
         log_joint = mixture_log_prob(a, src)
-        if cfg.coupling == "labels" and self.has_handles:
+        if cfg.coupling == "labels" and self.source_is_fixed:
             if labels is None:
                 raise ValueError("coupling 'labels' needs per-sample handle labels")
             r = F.one_hot(labels, K).to(a.dtype)
         else:
-            r = torch.softmax(log_joint, dim=-1)
-        gamma = floor_weights(r, cfg.alpha)
+            r = self.coupling(a, log_joint)
+        gamma = floor_weights(r, cfg.alpha) if self.uses_floor else r.detach()
         x0a = src.mu + src.sigma[..., None] * draws.eps[:, :K]  # (B, K, d_a)
         xbar0 = self.lift(x0a, src.tau)
         xbar1 = torch.cat([a, a.new_zeros(B, self.lift_dim)], dim=-1)[:, None, :].expand_as(xbar0)
@@ -154,17 +184,20 @@ class FlowPolicy(nn.Module):
             xbar0, xbar1 = xbar0[rows, k][:, None], xbar1[rows, k][:, None]
             t = draws.t[rows, k][:, None]
             w = torch.ones(B, 1, dtype=a.dtype, device=a.device)
+            z = k
         else:
             t = draws.t[:, :K]
             w = gamma
+            z = torch.arange(K, device=a.device).repeat(B)
         xt = (1 - t[..., None]) * xbar0 + t[..., None] * xbar1
         u = xbar1 - xbar0
         n = xt.shape[1]
-        v = self.velocity(xt.reshape(B * n, -1), t.reshape(B * n), h.repeat_interleave(n, 0))
+        cond = self.field_condition(h.repeat_interleave(n, 0), z)
+        v = self.velocity(xt.reshape(B * n, -1), t.reshape(B * n), cond)
         sq_err = ((v.reshape(B, n, -1) - u) ** 2).sum(-1)
         parts["fm"] = (w * sq_err).sum(-1).mean()
         total = parts["fm"]
-        if self.cfg.model.source == "learned" and self.has_handles:
+        if self.learns_source and not self.source_is_fixed:
             parts["src"] = -torch.logsumexp(log_joint, dim=-1).mean()
             total = total + cfg.w_src * parts["src"]
             if K > 1:
@@ -199,26 +232,55 @@ class FlowPolicy(nn.Module):
         x0a = src.mu[rows, z] + src.sigma[rows, z][:, None] * eps
         x = self.lift(x0a, src.tau[rows, z])
         x_start = x
+        cond = self.field_condition(h, z)
         n = self.cfg.model.n_steps
         path = [x] if return_path else None
         for i in range(n):
             t = torch.full((B,), i / n, dtype=x.dtype, device=x.device)
-            x = x + self.velocity(x, t, h) / n
+            x = x + self.velocity(x, t, cond) / n
             if path is not None:
                 path.append(x)
         return SampleOutput(action=x[:, : self.act_dim], handle=z, source=x_start, probs=probs,
                             path=torch.stack(path) if path is not None else None)
 
 
+# Rows per policy evaluation in closed-loop rollouts. CPU GEMM kernels round a row's result
+# differently depending on the batch's row count and the row's place in a tail tile, so a
+# rollout evaluated in batches of varying size would not replay bit for bit. Evaluating in
+# blocks of exactly ROW_BLOCK rows (a multiple of every common micro-tile height: 4, 6, 8,
+# 12, 16, 24, 32, 48) makes each row's numbers independent of which other rows share its batch.
+ROW_BLOCK = 96
+
+
+def sample_rows(policy: FlowPolicy, obs: torch.Tensor, handle_u: torch.Tensor, eps: torch.Tensor,
+                handle: torch.Tensor | None = None) -> SampleOutput:
+    """`policy.sample` in fixed blocks of ROW_BLOCK rows (the last padded): batch-invariant."""
+    n = obs.shape[0]
+    pad = (-n) % ROW_BLOCK
+    if pad:
+        idx = torch.cat([torch.arange(n), torch.full((pad,), n - 1, dtype=torch.long)])
+        obs, handle_u, eps = obs[idx], handle_u[idx], eps[idx]
+        handle = handle[idx] if handle is not None else None
+    outs = [policy.sample(obs[i:i + ROW_BLOCK], handle_u[i:i + ROW_BLOCK], eps[i:i + ROW_BLOCK],
+                          handle=None if handle is None else handle[i:i + ROW_BLOCK])
+            for i in range(0, n + pad, ROW_BLOCK)]
+    return SampleOutput(action=torch.cat([o.action for o in outs])[:n],
+                        handle=torch.cat([o.handle for o in outs])[:n],
+                        source=torch.cat([o.source for o in outs])[:n],
+                        probs=torch.cat([o.probs for o in outs])[:n], path=None)
+
+
 class SLFMPolicy(FlowPolicy):
     """State-conditioned Gaussian-mixture source with orthogonal lift (the paper's method)."""
+
+    uses_fixed_source = True
 
     def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int):
         super().__init__(cfg, obs_dim, act_dim)
         m, K = cfg.model, self.n_handles
         self.register_buffer("anchors", torch.eye(max(self.lift_dim, K))[:K, : self.lift_dim])
         self.head = ResidualMLP(m.width, K * (1 + act_dim + 1 + self.lift_dim), m.width, m.head_depth)
-        if m.source == "fixed":
+        if self.source_is_fixed:
             self.register_buffer("fixed_means", torch.tensor(m.fixed_means, dtype=torch.float32))
 
     def source(self, h: torch.Tensor) -> SourceParams:
@@ -226,7 +288,7 @@ class SLFMPolicy(FlowPolicy):
         out = self.head(h)
         logits, mu, raw_sigma, tau = torch.split(out, [K, K * d_a, K, K * d_g], dim=-1)
         tau = tau.reshape(B, K, d_g)
-        if self.cfg.model.source == "fixed":
+        if self.source_is_fixed:
             return SourceParams(
                 logits=torch.zeros(B, K, dtype=h.dtype, device=h.device),
                 mu=self.fixed_means.to(h.dtype)[None].expand(B, K, d_a),
@@ -245,6 +307,7 @@ class FMPolicy(FlowPolicy):
     """Standard conditional flow matching: one N(0, I) source, one field."""
 
     has_handles = False
+    learns_source = False
 
     @staticmethod
     def handle_count(cfg: RunConfig) -> int:
@@ -257,10 +320,107 @@ class FMPolicy(FlowPolicy):
                             sigma=h.new_ones(B, 1), tau=zeros(B, 1, 0))
 
 
+class CPDPolicy(SLFMPolicy):
+    """Conditional prior: one state-conditioned Gaussian fitted by NLL; no handles, no lift."""
+
+    has_handles = False
+    uses_fixed_source = False
+
+    @staticmethod
+    def handle_count(cfg: RunConfig) -> int:
+        return 1
+
+
+class ZFieldPolicy(SLFMPolicy):
+    """The handle is an input of the field, v(x_t, t, s, z); source and prior as SL-FM w/o lift."""
+
+    def condition_extra_dim(self) -> int:
+        return self.cfg.model.n_handles
+
+    def field_condition(self, h: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return torch.cat([h, F.one_hot(z, self.n_handles).to(h.dtype)], dim=-1)
+
+
+class _GlobalSourcePolicy(FlowPolicy):
+    """A state-independent K-component isotropic source in action space, fixed before training,
+    with hard pairings (each action trains only with its own component's noise)."""
+
+    learns_source = False
+    uses_floor = False
+
+    def __init__(self, cfg: RunConfig, obs_dim: int, act_dim: int):
+        super().__init__(cfg, obs_dim, act_dim)
+        K = self.n_handles
+        self.register_buffer("global_logits", torch.zeros(K))
+        self.register_buffer("global_means", torch.zeros(K, act_dim))
+        self.register_buffer("global_sigma", torch.ones(K))
+        self.register_buffer("cluster_centres", torch.zeros(K, act_dim))
+        self.register_buffer("cluster_to_handle", torch.arange(K))
+
+    def source(self, h: torch.Tensor) -> SourceParams:
+        B, K = h.shape[0], self.n_handles
+        dt = h.dtype
+        return SourceParams(logits=self.global_logits.to(dt)[None].expand(B, K),
+                            mu=self.global_means.to(dt)[None].expand(B, K, self.act_dim),
+                            sigma=self.global_sigma.to(dt)[None].expand(B, K), tau=h.new_zeros(B, K, 0))
+
+    def coupling(self, a: torch.Tensor, log_joint: torch.Tensor) -> torch.Tensor:
+        """Hard pairing: each action's global cluster, mapped through the cluster -> handle pairing."""
+        d = ((a[:, None, :] - self.cluster_centres.to(a.dtype)[None]) ** 2).sum(-1)
+        return F.one_hot(self.cluster_to_handle[d.argmin(-1)], self.n_handles).to(a.dtype)
+
+
+class MMFMPolicy(_GlobalSourcePolicy):
+    """MM-FM: a global action-space Gaussian mixture fitted to all training actions (EM); each
+    action is paired with noise from its own (most responsible) component."""
+
+    def fit_source(self, actions: torch.Tensor, seed: int) -> None:
+        from .clustering import fit_isotropic_gmm
+
+        gmm = fit_isotropic_gmm(actions.double().cpu().numpy(), self.n_handles, seed)
+        self.global_logits.copy_(torch.from_numpy(np.log(gmm.weights)))
+        self.global_means.copy_(torch.from_numpy(gmm.means))
+        self.global_sigma.copy_(torch.from_numpy(gmm.sigma))
+        self.cluster_centres.copy_(torch.from_numpy(gmm.means))
+
+    def coupling(self, a: torch.Tensor, log_joint: torch.Tensor) -> torch.Tensor:
+        """Each action's own component: the most responsible one under the global mixture."""
+        return F.one_hot(log_joint.argmax(-1), self.n_handles).to(a.dtype)
+
+
+class ModalCouplingPolicy(_GlobalSourcePolicy):
+    """Modal coupling: fixed global source anchors (not fitted to the data) and a hard pairing
+    of action clusters (k-means) to anchors, chosen once for all states."""
+
+    ANCHOR_RADIUS = 2.0
+    ANCHOR_SIGMA = 0.5
+
+    def fit_source(self, actions: torch.Tensor, seed: int) -> None:
+        from .clustering import best_pairing, fixed_anchors, kmeans
+
+        x = actions.double().cpu().numpy()
+        K = self.n_handles
+        anchors = fixed_anchors(K, x.shape[1], self.ANCHOR_RADIUS, seed)
+        centres, labels = kmeans(x, K, seed)
+        pairing = best_pairing(centres, anchors)  # cluster j -> anchor pairing[j]
+        weights = np.bincount(labels, minlength=K) / len(labels)
+        handle_weights = np.zeros(K)
+        handle_weights[pairing] = weights
+        self.global_logits.copy_(torch.from_numpy(np.log(np.clip(handle_weights, 1e-6, None))))
+        self.global_means.copy_(torch.from_numpy(anchors))
+        self.global_sigma.fill_(self.ANCHOR_SIGMA)
+        self.cluster_centres.copy_(torch.from_numpy(centres))
+        self.cluster_to_handle.copy_(torch.from_numpy(pairing))
+
+
 POLICIES: dict[str, type[FlowPolicy]] = {
     "slfm": SLFMPolicy,
     "slfm-nolift": SLFMPolicy,  # RunConfig.lift_dim is 0 for every method but "slfm"
     "fm": FMPolicy,
+    "cpd": CPDPolicy,
+    "z-field": ZFieldPolicy,
+    "mm-fm": MMFMPolicy,
+    "modal-coupling": ModalCouplingPolicy,
 }
 
 

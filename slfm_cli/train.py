@@ -65,6 +65,7 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         policy = build_policy(cfg, obs.shape[1], act.shape[1])
+    policy.fit_source(act, cfg.seed)
     policy.to(device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     start_epoch, log_rows = 0, []

@@ -115,7 +115,7 @@ def test_deploy_seed_changes_samples(runs, tmp_path):
     _, results, dirs = runs
     ok(invoke("deploy", "--checkpoint", dirs["slfm"], "--out", tmp_path, "--samples", 64, "--seed", 9))
     a = pd.read_parquet(results / "crossing_samples-slfm-s1.parquet")
-    b = pd.read_parquet(tmp_path / "crossing_samples-slfm-s1.parquet")
+    b = pd.read_parquet(tmp_path / "crossing_samples-slfm-s1-e9.parquet")  # the eval seed is in the name
     assert not a[a.kind == "free"].a_x.equals(b[b.kind == "free"].a_x)
 
 
