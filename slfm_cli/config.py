@@ -30,9 +30,12 @@ class ModelConfig:
     depth: int = 6  # residual Mish layers of the encoder and of the field
     head_depth: int = 2  # residual layers of the source-prior head
     time_features: int = 8
-    sigma_min: float = 1e-3
-    # sigma_iso > 0 fixes every component's isotropic scale at sigma_iso (the paper's
-    # sigma_iso); 0 learns sigma_k(s) = sigma_min + softplus(.) with the mixture NLL.
+    # Floor on the learned component scales (normalised action units). Each handle's flow must
+    # also carry its floor share of the other modes' actions; with the NLL alone the scales shrink
+    # to a cluster's width and that share is squeezed into the Gaussian's tails (Avoiding success
+    # 0.26 at sigma_min = 1e-3 vs 0.74 at 0.5 after 600 epochs, seed 0; see README).
+    sigma_min: float = 0.5
+    # sigma_iso > 0 fixes every component's isotropic scale at sigma_iso instead of learning it.
     sigma_iso: float = 0.0
     n_steps: int = 10  # Euler steps
     # "learned": the state-conditioned mixture of the paper. "fixed": the task supplies
@@ -108,7 +111,7 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "cpu": {
         "model": {"width": 256, "depth": 3, "head_depth": 1},
         "loss": {"estimator": "sampled"},
-        "train": {"epochs": 600, "batch_size": 512},
+        "train": {"epochs": 1000, "batch_size": 512},
     },
 }
 

@@ -24,7 +24,7 @@ def test_layering_precedence():
     assert base.model.n_steps == RunConfig().model.n_steps  # dataclass default
     cpu = build(preset="cpu")
     assert cpu.model.depth == 3 and cpu.model.width == 256 and cpu.model.head_depth == 1
-    assert cpu.loss.estimator == "sampled" and cpu.train.epochs == 600 and cpu.train.batch_size == 512
+    assert cpu.loss.estimator == "sampled" and cpu.train.epochs == 1000 and cpu.train.batch_size == 512
     assert build(preset="paper") == base
     # TOML beats the preset; CLI overrides beat TOML
     toml = {"model": {"width": 32}, "train": {"epochs": 7}}
