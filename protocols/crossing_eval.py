@@ -15,6 +15,21 @@ def _state_values(variant: str) -> list[float]:
     return [0.0] if variant == "default" else [-1.0, 1.0]
 
 
+def intended_modes(ck: Checkpoint, handle: np.ndarray, state: float) -> np.ndarray:
+    """The target mode each handle is trained toward under the method's own coupling.
+
+    Fixed-source methods use the diagnostic's coupling; global-source methods (MM-FM, modal
+    coupling) pair a handle with a global action cluster, whose centre lies at one mode.
+    """
+    policy = ck.policy
+    if hasattr(policy, "cluster_centres"):
+        centres = ck.act_norm.decode(policy.cluster_centres.double().numpy())
+        cluster_of_handle = np.argsort(policy.cluster_to_handle.numpy())
+        modes = crossing.nearest(centres[cluster_of_handle], crossing.TARGETS)
+        return modes[handle]
+    return crossing.coupled_mode(handle, np.full(len(handle), state))
+
+
 def sample_crossing(ck: Checkpoint, seed: int, n: int, n_paths: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Per-sample table and per-step path table.
 
@@ -37,8 +52,9 @@ def sample_crossing(ck: Checkpoint, seed: int, n: int, n_paths: int) -> tuple[pd
             action = ck.act_norm.decode(out.action).numpy()
             x0 = ck.act_norm.decode(out.source[:, : policy.act_dim]).numpy()
             handle = out.handle.numpy() if policy.has_handles else np.full(n, -1)
+            intended = intended_modes(ck, handle, s) if k is not None else np.full(n, -1)
             rows.append(pd.DataFrame({
-                "state": s, "kind": kind, "sample": ids, "handle": handle,
+                "state": s, "kind": kind, "sample": ids, "handle": handle, "intended_mode": intended,
                 "x0_x": x0[:, 0], "x0_y": x0[:, 1], "a_x": action[:, 0], "a_y": action[:, 1]}))
             path = ck.act_norm.decode(out.path[:, :n_paths, : policy.act_dim]).numpy()  # (S+1, P, 2)
             steps, samples = np.meshgrid(np.arange(path.shape[0]), np.arange(path.shape[1]), indexing="ij")
@@ -48,7 +64,7 @@ def sample_crossing(ck: Checkpoint, seed: int, n: int, n_paths: int) -> tuple[pd
                 "x": path[..., 0].ravel(), "y": path[..., 1].ravel()}))
         for ref in ("target_a", "target_b"):
             a, mode = crossing.sample_targets(seed, n, np.full(n, s), f"crossing/{ref}/{s}")
-            rows.append(pd.DataFrame({"state": s, "kind": ref, "sample": ids, "handle": -1,
+            rows.append(pd.DataFrame({"state": s, "kind": ref, "sample": ids, "handle": -1, "intended_mode": -1,
                                       "x0_x": np.nan, "x0_y": np.nan, "a_x": a[:, 0], "a_y": a[:, 1]}))
     samples_df = pd.concat(rows, ignore_index=True)
     paths_df = pd.concat(paths, ignore_index=True)
@@ -64,8 +80,7 @@ def crossing_metrics(samples: pd.DataFrame) -> dict[str, float]:
     forced = samples[samples.kind == "forced"]
     if len(forced):
         end = crossing.nearest(forced[["a_x", "a_y"]].to_numpy(), crossing.TARGETS)
-        out["identity"] = float(np.mean(end == crossing.coupled_mode(forced.handle.to_numpy(),
-                                                                    forced.state.to_numpy())))
+        out["identity"] = float(np.mean(end == forced.intended_mode.to_numpy()))
     else:
         out["identity"] = float("nan")
     free = samples[samples.kind == "free"]

@@ -9,7 +9,7 @@ import pandas as pd
 
 from .tables import TableError, atomic_path, read_table, table_kind
 
-METHOD_ORDER = ["slfm", "slfm-nolift", "fm"]
+METHOD_ORDER = ["slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling", "z-field"]
 
 
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
@@ -50,9 +50,12 @@ def crossing_section(samples: pd.DataFrame, paths: pd.DataFrame | None, out: Pat
         rows.append({"method": method, "seed": seed, **crossing_metrics(g)})
     per_seed = pd.DataFrame(rows)
     lines = ["## Crossing-flow diagnostic", "",
-             "Handle identity: share of forced-handle samples ending in that handle's coupled mode. "
+             "Handle identity: share of forced-handle samples ending in the mode that handle is trained toward "
+             "(the diagnostic's coupling; for global-source methods, the mode at its action cluster). "
              "Composite rate: share of free samples whose start branch (nearest source centre) is coupled "
-             "to a mode other than the one they end in. Energy: energy distance between free samples and "
+             "to a mode other than the one they end in (geometric, relative to the diagnostic's sources; for "
+             "global-source methods, whose sources sit elsewhere, it only says their paths do not follow the "
+             "diagnostic's branches). Energy: energy distance between free samples and "
              "target samples; the reference is the same distance between two independent target sets. "
              "Mean ± s.d. over seeds. The paper reports no numbers for this diagnostic.", "",
              "| Method | Seeds | Handle identity | Composite rate | Energy distance | Reference energy |",
