@@ -18,7 +18,7 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
     for d in dirs:
         if not d.exists():
             raise TableError(f"report: folder not found: {d}")
-        for path in sorted(d.rglob("*.parquet")):
+        for path in sorted(d.glob("*.parquet")):
             kind = table_kind(path)
             if kind is None or kind == "train_log":
                 continue
