@@ -1,0 +1,142 @@
+"""Every registered method through the same train -> deploy -> intervene path, and the pieces
+each baseline overrides (source, coupling, field conditioning)."""
+
+from __future__ import annotations
+
+import inspect
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from protocols.crossing_eval import crossing_metrics, sample_crossing
+from protocols.deploy import deploy_avoiding
+from protocols.intervene import InterveneConfig, intervene, parse_pairs
+from slfm_cli import checkpoint, clustering
+from slfm_cli.config import METHODS, build
+from slfm_cli.policy import POLICIES, FlowPolicy, TrainDraws, build_policy
+from slfm_cli.train import train
+from tasks.registry import get_task
+
+TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
+        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1}}
+
+
+def tiny_run(tmp_path, task: str, method: str, extra: dict | None = None):
+    overrides = {**TINY, **(extra or {})}
+    cfg = build(task, method, 0, get_task(task).defaults(), overrides=overrides)
+    out = tmp_path / f"{task}-{method}"
+    train(cfg, get_task(task).dataset(cfg, None), out, progress=False)
+    return checkpoint.load(out, expect_task=task)
+
+
+def test_registry_matches_config():
+    assert set(POLICIES) == set(METHODS)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_every_method_trains_deploys_and_intervenes(tmp_path, method):
+    ck = tiny_run(tmp_path, "crossing", method, {"data": {"n_samples": 128}})
+    samples, paths = sample_crossing(ck, 0, 32, 4)
+    metrics = crossing_metrics(samples)
+    assert np.isfinite(metrics["energy"]) and 0 <= metrics["composite"] <= 1
+    assert (samples.kind == "forced").any() == ck.policy.has_handles
+
+    ck = tiny_run(tmp_path, "avoiding", method, {"data": {"source": "scripted", "n_demos": 24}})
+    episodes, steps, timing = deploy_avoiding(ck, 0, 6, progress=False)
+    assert len(episodes) == 6 and episodes.route.str.len().eq(3).all()
+    for handles in episodes.handles:
+        assert ((handles >= 0) & (handles < ck.policy.n_handles)).all()
+    cfg = InterveneConfig(pairs=parse_pairs("0-1", ck.cfg.model.n_handles), window=2, n_states=2,
+                          entropy_threshold=0.0, candidates=4, chunk=1)
+    target, _ = intervene(ck, cfg, tmp_path / "iv", method, progress=False)
+    table = pd.read_parquet(target)
+    controls = table[table.intervention.isin(["same_handle", "same_noise"])]
+    assert (controls.future_sep_m == 0.0).all() and (controls.route_a == controls.route_b).all()
+    expected = "change_handle" if ck.policy.has_handles else "noise_resample"
+    assert (table.intervention == expected).any()
+
+
+def test_no_field_signature_takes_a_handle():
+    params = list(inspect.signature(FlowPolicy.velocity).parameters)
+    assert params == ["self", "x", "t", "h"]
+    for cls in POLICIES.values():
+        assert cls.velocity is FlowPolicy.velocity  # no variant rewires the field itself
+
+
+def _policy(method: str, act_dim: int = 3, K: int = 3):
+    cfg = build("avoiding", method, 0, {}, overrides={"model": {"width": 8, "depth": 1, "head_depth": 0,
+                                                                  "n_handles": K}})
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        return build_policy(cfg, 4, act_dim)
+
+
+def test_z_field_conditions_on_the_handle_and_slfm_does_not():
+    h = torch.randn(5, 8)
+    z0, z1 = torch.zeros(5, dtype=torch.long), torch.ones(5, dtype=torch.long)
+    zf = _policy("z-field")
+    assert not torch.equal(zf.field_condition(h, z0), zf.field_condition(h, z1))
+    sl = _policy("slfm")
+    assert torch.equal(sl.field_condition(h, z0), sl.field_condition(h, z1))
+
+
+def test_cpd_is_one_learned_gaussian_without_handles():
+    p = _policy("cpd")
+    assert p.n_handles == 1 and not p.has_handles and p.lift_dim == 0
+    obs, a = torch.randn(16, 4), torch.randn(16, 3)
+    draws = TrainDraws(eps=torch.randn(16, 1, 3), t=torch.rand(16, 1), handle_u=torch.rand(16))
+    out = p.loss(obs, a, draws)
+    assert "src" in out.parts and "anchor" not in out.parts
+
+
+def _clustered(seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.tensor([[4.0, 0.0], [-4.0, 0.0], [0.0, 4.0]])
+    labels = torch.arange(300) % 3
+    return (centres[labels] + 0.3 * torch.randn(300, 2, generator=g)).double(), labels, centres
+
+
+def test_mm_fm_fits_a_global_mixture_and_pairs_each_action_with_its_own_component():
+    x, labels, centres = _clustered()
+    p = _policy("mm-fm", act_dim=2)
+    p.fit_source(x.float(), seed=0)
+    assert torch.allclose(p.global_logits.exp().sum(), torch.tensor(1.0))
+    # every true centre has a fitted component within 0.2
+    d = torch.cdist(centres.double(), p.global_means.double())
+    assert (d.min(1).values < 0.2).all()
+    src = p.source(torch.zeros(300, 8))
+    from slfm_cli.policy import mixture_log_prob
+
+    r = p.coupling(x.float(), mixture_log_prob(x.float(), src))
+    assert torch.equal(r.sum(-1), torch.ones(300))  # hard one-hot
+    own = r.argmax(-1)
+    # the pairing agrees with the true clusters up to relabelling
+    for j in range(3):
+        assert own[labels == j].unique().numel() == 1
+
+
+def test_modal_coupling_uses_fixed_anchors_and_the_cheapest_pairing():
+    x, labels, _ = _clustered()
+    p = _policy("modal-coupling", act_dim=2)
+    p.fit_source(x.float(), seed=0)
+    anchors = clustering.fixed_anchors(3, 2, p.ANCHOR_RADIUS, 0)
+    assert np.allclose(p.global_means.numpy(), anchors, atol=1e-6)  # not fitted to the data
+    assert torch.allclose(p.global_sigma, torch.full((3,), p.ANCHOR_SIGMA))
+    centres = p.cluster_centres.double().numpy()
+    pairing = p.cluster_to_handle.numpy()
+    cost = lambda perm: sum(((centres[j] - anchors[perm[j]]) ** 2).sum() for j in range(3))  # noqa: E731
+    import itertools
+
+    assert cost(pairing) <= min(cost(q) for q in itertools.permutations(range(3))) + 1e-12
+
+
+def test_kmeans_and_gmm_recover_separated_clusters():
+    x, labels, centres = _clustered(1)
+    got, lab = clustering.kmeans(x.numpy(), 3, seed=0)
+    assert np.sort(np.linalg.norm(got[:, None] - centres.numpy()[None], axis=-1).min(1)).max() < 0.2
+    assert len(set(zip(lab, labels.numpy(), strict=True))) == 3  # a relabelling, nothing mixed
+    gmm = clustering.fit_isotropic_gmm(x.numpy(), 3, seed=0)
+    assert np.allclose(np.sort(gmm.weights), [1 / 3] * 3, atol=0.02)
+    assert np.allclose(gmm.sigma, 0.3, atol=0.06)
