@@ -76,9 +76,9 @@ def parse_pairs(text: str, n_handles: int) -> tuple[tuple[int, int], ...]:
 
 def intervention_kind(ck: Checkpoint) -> tuple[str, str]:
     """(changed, control) intervention names for this checkpoint's method."""
-    if ck.policy.has_handles:
-        return "change_handle", "same_handle"
-    return "noise_resample", "same_noise"
+    if not ck.policy.has_handles:
+        return "noise_resample", "same_noise"
+    return ("change_z" if ck.cfg.method == "z-field" else "change_handle"), "same_handle"
 
 
 def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics: AvoidingPhysics) -> pd.DataFrame:

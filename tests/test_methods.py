@@ -54,7 +54,7 @@ def test_every_method_trains_deploys_and_intervenes(tmp_path, method):
     table = pd.read_parquet(target)
     controls = table[table.intervention.isin(["same_handle", "same_noise"])]
     assert (controls.future_sep_m == 0.0).all() and (controls.route_a == controls.route_b).all()
-    expected = "change_handle" if ck.policy.has_handles else "noise_resample"
+    expected = {"z-field": "change_z"}.get(method, "change_handle" if ck.policy.has_handles else "noise_resample")
     assert (table.intervention == expected).any()
 
 
