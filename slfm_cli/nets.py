@@ -5,7 +5,20 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish, x tanh(softplus(x)). Under autograd: torch's fused kernel. Without it (sampling):
+    the same function as x n / (n + 2), n = e^x (e^x + 2), which on CPU is several times faster
+    than torch's kernel, whose softplus takes slow paths for the large negative pre-activations
+    trained networks produce (differences ~1e-7)."""
+    if torch.is_grad_enabled() and x.requires_grad:
+        return F.mish(x)
+    e = torch.exp(x.clamp(max=20.0))
+    n = e * (e + 2.0)
+    return x * n / (n + 2.0)
 
 
 class ResidualMLP(nn.Module):
@@ -16,12 +29,11 @@ class ResidualMLP(nn.Module):
         self.inp = nn.Linear(d_in, width)
         self.layers = nn.ModuleList(nn.Linear(width, width) for _ in range(depth))
         self.out = nn.Linear(width, d_out)
-        self.act = nn.Mish()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.act(self.inp(x))
+        h = mish(self.inp(x))
         for layer in self.layers:
-            h = h + self.act(layer(h))
+            h = h + mish(layer(h))
         return self.out(h)
 
 
