@@ -4,7 +4,9 @@
    decision call of an episode is its first policy call whose observed actual y lies in
    the pre-obstacle band and whose handle distribution pi(.|s) has entropy at least
    `entropy_threshold * ln K` (methods without a handle prior use the first call in the
-   band). The first `n_states` episodes that have one are the matched states.
+   band). The first `n_states` episodes that have one are the matched states. The search
+   advances episodes one policy call at a time and drops an episode once it has ended or
+   its actual y has passed the band's upper edge.
 2. Replay. Each matched episode is replayed from reset with the same streams up to, not
    including, its decision call; the replayed state equals the original rollout's.
 3. Branch. From that state every branch forces its handle (or, for FM, draws its source
@@ -81,20 +83,38 @@ def intervention_kind(ck: Checkpoint) -> tuple[str, str]:
     return ("change_z" if ck.cfg.method == "z-field" else "change_handle"), "same_handle"
 
 
-def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics: AvoidingPhysics) -> pd.DataFrame:
+def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics: AvoidingPhysics,
+                        timing: dict | None = None) -> pd.DataFrame:
+    """Decision calls of free episodes 0..candidates-1; each episode is advanced one policy call
+    at a time and dropped as soon as its decision call is found or it can no longer have one
+    (it ended, or its actual y passed the band), so the search costs only the prefixes."""
     n_candidates = cfg.candidates or 4 * cfg.n_states
     runner = Rollouts(ck, cfg.seed, AvoidingEnv(n_candidates, physics))
-    calls = CallLog()
-    runner.run(runner.initial(np.arange(n_candidates)), calls_log=calls)
-    df = calls.frame()
-    in_band = (df.y >= BAND[0]) & (df.y <= BAND[1])
-    if ck.policy.has_handles:
-        in_band &= df.entropy >= cfg.entropy_threshold * math.log(ck.policy.n_handles)
-    first = df[in_band].sort_values(["episode", "call"]).groupby("episode").head(1)
+    state = runner.initial(np.arange(n_candidates))
+    threshold = cfg.entropy_threshold * math.log(ck.policy.n_handles) if ck.policy.has_handles else -1.0
+    found: list[dict] = []
+    steps = 0
+    while len(state.episode):
+        calls = CallLog()
+        before = state.env.steps.copy()
+        state = runner.run(state, calls_log=calls, stop_at_call=state.calls + 1)
+        steps += int((state.env.steps - before).sum())
+        made = calls.frame()
+        hit = (made.y >= BAND[0]) & (made.y <= BAND[1]) & (made.entropy >= threshold)
+        for row in made[hit].itertuples():
+            found.append({"episode": row.episode, "decision_call": row.call, "decision_step": row.step,
+                          "decision_entropy": row.entropy})
+        resolved = set(made[hit].episode)
+        y_now = state.history[:, -1, 3]
+        keep = [i for i, e in enumerate(state.episode)
+                if e not in resolved and not state.env.done[i] and y_now[i] <= BAND[1]]
+        state = state.take(np.asarray(keep, dtype=np.int64))
+    if timing is not None:
+        timing["search_steps"] = steps
+    first = pd.DataFrame(found, columns=["episode", "decision_call", "decision_step", "decision_entropy"])
     first = first.sort_values("episode").head(cfg.n_states).reset_index(drop=True)
-    return pd.DataFrame({"state_id": np.arange(len(first)), "episode": first.episode.to_numpy(),
-                         "decision_call": first.call.to_numpy(), "decision_step": first.step.to_numpy(),
-                         "decision_entropy": first.entropy.to_numpy()})
+    first.insert(0, "state_id", np.arange(len(first)))
+    return first
 
 
 def replay_prefix(runner: Rollouts, episodes: np.ndarray, decision_calls: np.ndarray) -> RolloutState:
@@ -130,12 +150,14 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
                           noise_branch=arm + 1)
     runner.env = AvoidingEnv(len(branches.episode), physics)
     steps = StepLog()
+    start_steps = branches.env.steps.copy()
     final = runner.run(branches, intervention=iv, steps_log=steps)
     if runner_timing is not None:
         runner_timing["policy_s"] = runner_timing.get("policy_s", 0.0) + runner.policy_s
         runner_timing["env_s"] = runner_timing.get("env_s", 0.0) + runner.env_s
         runner_timing["branch_steps"] = runner_timing.get("branch_steps", 0) + int(
-            (final.env.steps - branches.env.steps).sum())
+            (final.env.steps - start_steps).sum())
+        runner_timing["replay_steps"] = runner_timing.get("replay_steps", 0) + int(prefix.env.steps.sum())
     row_ids = np.concatenate([r[0] for r in steps.rows])
     positions = np.concatenate([r[3] for r in steps.rows])[:, 2:4]
     order = np.argsort(row_ids, kind="stable")
@@ -180,7 +202,7 @@ def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, pro
         if states_file.exists():
             states = read_table(states_file)[0]
         else:
-            states = find_matched_states(ck, cfg, physics)
+            states = find_matched_states(ck, cfg, physics, timing)
             write_table(states, states_file, "intervene_states", ck.cfg.to_dict())
         if len(states) == 0:
             raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
