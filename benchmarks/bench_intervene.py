@@ -1,0 +1,44 @@
+"""Cost of the same-prefix protocol relative to free deployment of the same number of steps.
+
+ratio = (protocol wall time) / (free-deployment seconds per control step x the protocol's branch
+steps). The protocol's time includes the decision-state search, the prefix replays, the branches
+and writing the parts.
+Run: python -m benchmarks.bench_intervene --checkpoint RUN_DIR [--states 64] [--episodes 480]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+from protocols.deploy import deploy_avoiding
+from protocols.intervene import InterveneConfig, intervene, parse_pairs
+from slfm_cli import checkpoint
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--states", type=int, default=64)
+    parser.add_argument("--episodes", type=int, default=480)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
+    _, _, free = deploy_avoiding(ck, args.seed, args.episodes, progress=False, keep_trajectories=False)
+    cfg = InterveneConfig(pairs=parse_pairs("all", ck.cfg.model.n_handles), window=5, n_states=args.states,
+                          seed=args.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        _, timing = intervene(ck, cfg, Path(tmp), "bench", progress=False)
+    per_step = free["total_s"] / free["control_steps"]
+    result = {"free_episodes": args.episodes, "free_total_s": free["total_s"],
+              "free_control_steps": free["control_steps"], "free_s_per_step": per_step,
+              **{f"protocol_{k}": v for k, v in timing.items()},
+              "free_s_for_branch_steps": per_step * timing["branch_steps"],
+              "ratio_protocol_to_free": timing["total_s"] / (per_step * timing["branch_steps"])}
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
