@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from .tables import TableError, atomic_path, read_table, table_kind
+from .tables import TableError, atomic_path, read_table, save_figure, table_kind
 
 METHOD_ORDER = ["slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling", "z-field"]
 
@@ -96,14 +96,7 @@ def crossing_figure(paths: pd.DataFrame, target: Path) -> None:
         ax.set_xlim(-1.8, 1.8)
         ax.set_ylim(-1.8, 1.8)
         ax.set_aspect("equal")
-    fig.tight_layout()
-    tmp = atomic_path(target)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-        plt.close(fig)
+    save_figure(fig, target)
 
 
 def build_report(dirs: list[Path], out: Path) -> str:

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from .tables import atomic_path
+from .tables import save_figure
 
 # The paper's "D3IL Avoiding results" table: (success, route entropy).
 PAPER_AVOIDING = {
@@ -98,14 +97,7 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
         ax.set_xlim(-0.32, 0.42)
         ax.set_ylim(0.25, 0.75)
         ax.set_aspect("equal")
-    fig.tight_layout()
-    tmp = atomic_path(target)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-        plt.close(fig)
+    save_figure(fig, target)
 
 
 # The paper's same-prefix intervention table: future sep. (m), route changed, both success,

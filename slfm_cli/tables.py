@@ -61,3 +61,17 @@ def table_kind(path: Path) -> str | None:
     except (OSError, pa.ArrowInvalid):
         return None
     return json.loads(raw).get("kind") if raw else None
+
+
+def save_figure(fig, target: Path) -> None:
+    """Write a matplotlib figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    tmp = atomic_path(target)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+        plt.close(fig)
