@@ -183,6 +183,45 @@ def intervene(
 
 
 @app.command()
+def sweep(
+    runs: Annotated[Path, typer.Option(help="Folder for the run folders (METHOD-sSEED).")],
+    results: Annotated[Path, typer.Option(help="Folder for the result tables.")],
+    task: Annotated[str, typer.Option(help="crossing | avoiding.")] = "avoiding",
+    methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "slfm,fm",
+    seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0,1,2",
+    preset: Annotated[str | None, typer.Option(help="paper | cpu.")] = None,
+    episodes: Annotated[int, typer.Option(help="avoiding: rollouts per deployment.")] = 480,
+    intervene_states: Annotated[int, typer.Option(help="avoiding: also run the protocol (0 = no).")] = 0,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address (default: a local one).")] = None,
+    cpus_per_job: Annotated[float, typer.Option(help="CPUs Ray reserves per job.")] = 1.0,
+) -> None:
+    """Train + deploy (+ intervene) every method x seed as Ray tasks (optional extra `slfm[ray]`)."""
+    try:
+        from slfm_cli.config import METHODS, ConfigError
+        from slfm_cli.sweep import SweepJob
+        from slfm_cli.sweep import sweep as run_sweep
+
+        names = [m.strip() for m in methods.split(",") if m.strip()]
+        unknown = [m for m in names if m not in METHODS]
+        if unknown or not names:
+            raise ConfigError(f"--methods: unknown method(s) {', '.join(unknown) or '(none given)'}")
+        try:
+            seed_list = [int(x) for x in seeds.split(",")]
+        except ValueError:
+            raise ConfigError(f"--seeds must be comma-separated integers, got '{seeds}'") from None
+        jobs = [SweepJob(task, m, s, runs, results, preset, episodes, intervene_states)
+                for m in names for s in seed_list]
+        codes = run_sweep(jobs, address, cpus_per_job)
+    except _known_errors() as exc:
+        _fail(str(exc))
+    failed = [name for name, c in codes.items() if any(c)]
+    for name, c in codes.items():
+        typer.echo(f"{name}: {'ok' if not any(c) else 'failed (exit codes ' + str(c) + ')'}")
+    if failed:
+        raise typer.Exit(code=1)
+
+
+@app.command()
 def report(
     dirs: Annotated[list[Path], typer.Argument(help="Folders holding result tables.")],
     out: Annotated[Path | None, typer.Option(help="Where report.md and figures go; default the first folder.")] = None,

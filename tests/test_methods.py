@@ -140,3 +140,38 @@ def test_kmeans_and_gmm_recover_separated_clusters():
     gmm = clustering.fit_isotropic_gmm(x.numpy(), 3, seed=0)
     assert np.allclose(np.sort(gmm.weights), [1 / 3] * 3, atol=0.02)
     assert np.allclose(gmm.sigma, 0.3, atol=0.06)
+
+
+def test_sweep_jobs_are_the_single_commands(tmp_path):
+    from slfm_cli.sweep import SweepJob
+
+    job = SweepJob("avoiding", "slfm", 2, tmp_path / "runs", tmp_path / "res", "cpu", 480, 100)
+    train, deploy, intervene_cmd = job.commands()
+    assert train[train.index("--out") + 1] == str(tmp_path / "runs" / "slfm-s2")
+    assert train[train.index("--preset") + 1] == "cpu" and "--resume" in train
+    assert train[train.index("--seed") + 1] == "2" and train[train.index("--method") + 1] == "slfm"
+    assert "train" in train and "deploy" in deploy and "intervene" in intervene_cmd
+    assert deploy[deploy.index("--checkpoint") + 1] == str(tmp_path / "runs" / "slfm-s2")
+    assert intervene_cmd[intervene_cmd.index("--states") + 1] == "100"
+
+
+def test_sweep_without_ray_is_one_clear_error(tmp_path, monkeypatch):
+    import builtins
+
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+
+    real_import = builtins.__import__
+
+    def no_ray(name, *args, **kwargs):
+        if name == "ray":
+            raise ImportError("no ray")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    result = CliRunner().invoke(app, ["sweep", "--runs", str(tmp_path), "--results", str(tmp_path)])
+    assert result.exit_code == 1 and result.stderr.strip().startswith("error: slfm sweep runs on Ray")
+    result = CliRunner().invoke(app, ["sweep", "--runs", str(tmp_path), "--results", str(tmp_path),
+                                      "--methods", "slfm,nope"])
+    assert result.exit_code == 1 and "nope" in result.stderr
