@@ -137,8 +137,8 @@ def intervention_section(pairs: pd.DataFrame) -> str:
              "Pairs of branches from one replayed prefix that differ only inside the intervention window. "
              "Mean over pairs with a bootstrap 95% interval (resampling matched states); paper values in "
              "brackets.", "",
-             "| Method | Intervention | Seeds | States | Pairs | Future sep. (m) | Route changed | Both success "
-             "| Both-succ. route chg. |", "|---|---|---|---|---|---|---|---|---|"]
+             "| Method | Intervention | Seeds | States | Decision step (median) | Pairs | Future sep. (m) "
+             "| Route changed | Both success | Both-succ. route chg. |", "|---|---|---|---|---|---|---|---|---|---|"]
     for (method, kind), g in sorted(df.groupby(["method", "intervention"]),
                                     key=lambda x: (x[0][0], order.index(x[0][1]) if x[0][1] in order else 9)):
         paper = PAPER_INTERVENTION.get((method, kind))
@@ -148,6 +148,7 @@ def intervention_section(pairs: pd.DataFrame) -> str:
             lo, hi = bootstrap_ci(v, g.cluster.to_numpy(), f"{method}/{kind}/{metric}")
             ref = f" [{paper[j]:.3f}]" if paper else ""
             cells.append(f"{v.mean():.3f} ({lo:.3f}–{hi:.3f}){ref}")
+        decision = g.drop_duplicates("cluster").decision_step.median()
         lines.append(f"| {LABELS.get(method, method)} | {kind} | {g.seed.nunique()} | {g.cluster.nunique()} | "
-                     f"{len(g)} | " + " | ".join(cells) + " |")
+                     f"{decision:g} | {len(g)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
