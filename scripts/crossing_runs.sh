@@ -9,7 +9,8 @@ SLFM=${SLFM:-.venv/bin/slfm}
 for seed in 0 1 2; do
     for method in slfm slfm-nolift fm cpd mm-fm modal-coupling z-field; do
         run="$RUNS/$method-s$seed"
-        [ -f "$run/model.safetensors" ] || "$SLFM" train --task crossing --method "$method" --seed "$seed" \
+        # --resume finishes an interrupted run and does nothing for a finished one
+        "$SLFM" train --task crossing --method "$method" --seed "$seed" --resume \
             --out "$run" --set train.threads="${THREADS:-0}" --no-progress
         "$SLFM" deploy --checkpoint "$run" --out "$RESULTS"
     done
@@ -17,7 +18,7 @@ done
 # the variant in which the state decides which pairs cross
 for method in slfm slfm-nolift fm; do
     run="$RUNS/state-$method-s0"
-    [ -f "$run/model.safetensors" ] || "$SLFM" train --task crossing --method "$method" --seed 0 \
+    "$SLFM" train --task crossing --method "$method" --seed 0 --resume \
         --set data.variant=state --out "$run" --set train.threads="${THREADS:-0}" --no-progress
     "$SLFM" deploy --checkpoint "$run" --out "$RESULTS/state-variant"
 done
