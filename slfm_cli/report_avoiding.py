@@ -75,7 +75,7 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
 
     methods = [m for m in PAPER_AVOIDING if m in set(steps.method)] + sorted(
         set(steps.method) - set(PAPER_AVOIDING))
-    fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods), 4.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(methods), figsize=(3.6 * len(methods), 3.6), squeeze=False)
     routes = sorted(set(episodes.route))
     cmap = plt.get_cmap("tab20", max(len(routes), 1))
     colour = {r: cmap(i) for i, r in enumerate(routes)}
@@ -95,7 +95,7 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
         ax.set_xlabel("y (m)")
         ax.set_ylabel("x (m)")
         ax.set_xlim(-0.32, 0.42)
-        ax.set_ylim(0.25, 0.75)
+        ax.set_ylim(0.18, 0.82)
         ax.set_aspect("equal")
     save_figure(fig, target)
 
