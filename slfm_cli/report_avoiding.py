@@ -139,8 +139,14 @@ def intervention_section(pairs: pd.DataFrame) -> str:
              "brackets.", "",
              "| Method | Intervention | Seeds | States | Decision step (median) | Pairs | Future sep. (m) "
              "| Route changed | Both success | Both-succ. route chg. |", "|---|---|---|---|---|---|---|---|---|---|"]
-    for (method, kind), g in sorted(df.groupby(["method", "intervention"]),
-                                    key=lambda x: (x[0][0], order.index(x[0][1]) if x[0][1] in order else 9)):
+    methods = ["fm", "cpd", "z-field", "mm-fm", "modal-coupling", "slfm-nolift", "slfm"]  # the paper's order
+
+    def rank(item):
+        method, kind = item[0]
+        return (methods.index(method) if method in methods else 99, method,
+                order.index(kind) if kind in order else 9)
+
+    for (method, kind), g in sorted(df.groupby(["method", "intervention"]), key=rank):
         paper = PAPER_INTERVENTION.get((method, kind))
         cells = []
         for j, metric in enumerate(INTERVENTION_METRICS):
