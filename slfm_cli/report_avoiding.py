@@ -132,7 +132,7 @@ def intervention_section(pairs: pd.DataFrame) -> str:
     df["both_success"] = (df.success_a & df.success_b).astype(float)
     df["both_success_route_change"] = df.both_success * df.route_changed
     df["cluster"] = df.seed.astype(str) + "/" + df.state_id.astype(str)
-    order = ["change_handle", "same_handle", "noise_resample", "same_noise", "change_z"]
+    order = ["noise_resample", "change_z", "change_handle", "same_noise", "same_handle"]
     lines = ["## Same-prefix source intervention (D3IL Avoiding)", "",
              "Pairs of branches from one replayed prefix that differ only inside the intervention window. "
              "Mean over pairs with a bootstrap 95% interval (resampling matched states); paper values in "
