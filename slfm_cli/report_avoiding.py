@@ -14,6 +14,7 @@ PAPER_AVOIDING = {
     "mm-fm": (0.225, 0.619), "modal-coupling": (0.335, 0.521), "cpd": (0.692, 0.944),
     "bet": (0.747, 0.844), "ibc": (0.760, 0.850), "fm": (0.798, 0.933),
     "slfm-nolift": (0.733, 0.907), "slfm": (0.825, 0.921),
+    "z-field": (0.708, None),  # the paper's benchmark-comparison table gives its Avoiding success only
 }
 LABELS = {"slfm": "SL-FM", "slfm-nolift": "SL-FM w/o lift", "fm": "FM", "cpd": "CPD", "mm-fm": "MM-FM",
           "modal-coupling": "Modal coupling", "z-field": "z-cond. field", "bet": "BeT", "ibc": "IBC"}
@@ -49,7 +50,8 @@ def avoiding_section(episodes: pd.DataFrame, steps: pd.DataFrame | None, out: Pa
     for method in order:
         g = stats[stats.method == method]
         paper = PAPER_AVOIDING.get(method)
-        ps, pe = (f"{paper[0]:.3f}", f"{paper[1]:.3f}") if paper else ("—", "—")
+        ps = f"{paper[0]:.3f}" if paper else "—"
+        pe = f"{paper[1]:.3f}" if paper and paper[1] is not None else "—"
         lines.append(f"| {LABELS.get(method, method)} | {len(g)} x {int(g.episodes.median())} | "
                      f"{_fmt(g.success.to_numpy())} | {_fmt(g.entropy.to_numpy())} | "
                      f"{int(g.routes.max())} | {_fmt(g.collision.to_numpy())} | {ps} | {pe} |")
