@@ -151,7 +151,8 @@ class FlowPolicy(nn.Module):
 
     # --- shared machinery -----------------------------------------------------------
     def velocity(self, x: torch.Tensor, t: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """The shared field; its inputs carry no handle."""
+        """The shared field v(x, t, c). For SL-FM c is the state embedding alone; only the z-field
+        baseline's `field_condition` appends the handle to c."""
         feats = time_features(t, self.cfg.model.time_features)
         return self.field(torch.cat([x, feats, h], dim=-1))
 
