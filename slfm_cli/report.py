@@ -80,9 +80,13 @@ def crossing_figure(paths: pd.DataFrame, target: Path) -> None:
     from tasks import crossing
 
     methods = _ordered(paths.method.unique())
-    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 4.2), squeeze=False)
+    ncols = min(4, len(methods))
+    nrows = -(-len(methods) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(4.2 * ncols, 4.2 * nrows), squeeze=False)
+    for ax in axes.flat[len(methods):]:
+        ax.set_visible(False)
     colours = plt.get_cmap("tab10")
-    for ax, method in zip(axes[0], methods, strict=False):
+    for ax, method in zip(axes.flat, methods, strict=False):
         g = paths[(paths.method == method) & (paths.seed == paths[paths.method == method].seed.min())]
         kind = "forced" if (g.kind == "forced").any() else "free"
         g = g[(g.kind == kind) & (g.state == g.state.max())]
