@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from slfm_cli.checkpoint import Checkpoint
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics
+from tasks.avoiding import AvoidingEnv, AvoidingPhysics, route_string
 
 from .rollout import CallLog, Rollouts, StepLog
 
@@ -29,7 +29,7 @@ def deploy_avoiding(ck: Checkpoint, seed: int, n_episodes: int, progress: bool =
     finally:
         physics.close()
     env_state = state.env
-    routes = [_route(d) for d in env_state.route_digits]
+    routes = [route_string(d) for d in env_state.route_digits]
     call_df = calls.frame()
     handles = call_df.sort_values(["episode", "call"]).groupby("episode").handle.apply(list)
     episodes = pd.DataFrame({
@@ -44,10 +44,6 @@ def deploy_avoiding(ck: Checkpoint, seed: int, n_episodes: int, progress: bool =
               "other_s": total - runner.policy_s - runner.env_s,
               "control_steps": int(env_state.steps.sum()), "policy_calls": int(state.calls.sum())}
     return episodes, steps_df, timing
-
-
-def _route(digits) -> str:
-    return "".join("-" if d < 0 else str(int(d)) for d in digits)
 
 
 def _steps_frame(log: StepLog, ck: Checkpoint, seed: int) -> pd.DataFrame:

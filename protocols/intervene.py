@@ -36,7 +36,7 @@ import pandas as pd
 from slfm_cli.checkpoint import Checkpoint
 from slfm_cli.config import ConfigError
 from slfm_cli.tables import read_table, write_table
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics
+from tasks.avoiding import AvoidingEnv, AvoidingPhysics, route_string
 
 from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog
 
@@ -148,7 +148,6 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
     else:
         iv = Intervention(first_call=first_call, window=cfg.window, handle=np.full_like(arm, -1),
                           noise_branch=arm + 1)
-    runner.env = AvoidingEnv(len(branches.episode), physics)
     steps = StepLog()
     start_steps = branches.env.steps.copy()
     final = runner.run(branches, intervention=iv, steps_log=steps)
@@ -163,7 +162,7 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
     order = np.argsort(row_ids, kind="stable")
     bounds = np.searchsorted(row_ids[order], np.arange(len(take) + 1))
     traj = [positions[order[bounds[i]:bounds[i + 1]]] for i in range(len(take))]
-    routes = ["".join("-" if d < 0 else str(int(d)) for d in row) for row in final.env.route_digits]
+    routes = [route_string(row) for row in final.env.route_digits]
     out = []
     for s_idx, st in enumerate(states.itertuples()):
         base = s_idx * n_arms

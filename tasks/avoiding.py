@@ -123,10 +123,11 @@ def label_route(xy: np.ndarray) -> str:
             digits[1] = _digit(x, L2_SPLITS)
         if digits[2] == UNREACHED and y >= L3_Y:
             digits[2] = _digit(x, L3_SPLITS)
-    return _route_string(digits)
+    return route_string(digits)
 
 
-def _route_string(digits) -> str:
+def route_string(digits) -> str:
+    """Latched level digits as the 3-character route, `-` for a level not reached."""
     return "".join("-" if d == UNREACHED else str(int(d)) for d in digits)
 
 
@@ -311,7 +312,7 @@ class AvoidingEnv:
         return self._state.collision.copy()
 
     def routes(self) -> list[str]:
-        return [_route_string(row) for row in self._state.route_digits]
+        return [route_string(row) for row in self._state.route_digits]
 
     def snapshot(self) -> AvoidingState:
         return self._state.copy()

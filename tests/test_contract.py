@@ -9,7 +9,7 @@ from protocols.rollout import HANDLE, NOISE, Rollouts, RolloutState, StepLog
 from slfm_cli import checkpoint, rng
 from slfm_cli.config import METHODS, RunConfig, build
 from slfm_cli.train import train
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics
+from tasks.avoiding import AvoidingEnv, AvoidingPhysics, route_string
 from tasks.registry import TASKS, get_task
 
 TINY_DATA = {"crossing": {"data": {"n_samples": 64}},
@@ -99,7 +99,7 @@ def rollout(ck, physics, seed, episodes, steps_log=None, on_step=None) -> Rollou
 
 
 def routes(state: RolloutState) -> list[str]:
-    return ["".join("-" if d < 0 else str(int(d)) for d in row) for row in state.env.route_digits]
+    return [route_string(row) for row in state.env.route_digits]
 
 
 def assert_states_equal(a: RolloutState, b: RolloutState, rows_a=None, rows_b=None):
