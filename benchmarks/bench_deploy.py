@@ -7,7 +7,7 @@
    using both cores.
 3. The same episodes deployed one at a time (--single N of them, scaled to all).
 
-Run: python -m benchmarks.bench_deploy --checkpoint RUN_DIR [--episodes 480] [--single 48]
+Run: python -m benchmarks.bench_deploy --checkpoint RUN_DIR [--episodes 480] [--single 48] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 
 from protocols.deploy import deploy_avoiding
 from slfm_cli import checkpoint
+from slfm_cli.allocator import keep_heap_pages
 from tasks.avoiding import AvoidingEnv, AvoidingPhysics
 
 
@@ -51,22 +52,39 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=480)
     parser.add_argument("--single", type=int, default=48, help="episodes run one at a time")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=5,
+                        help="deployment / physics-alone pairs, run alternately; medians are reported")
+    parser.add_argument("--glibc-defaults", action="store_true",
+                        help="leave glibc's allocator settings alone (the slfm command tunes them)")
     args = parser.parse_args()
+    if not args.glibc_defaults:
+        keep_heap_pages()
     ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
-    episodes, steps, timing = deploy_avoiding(ck, args.seed, args.episodes, progress=False)
-    physics_s, physics_steps = physics_alone(steps)
+    timings, physics_times = [], []
+    for _ in range(args.repeats):
+        episodes, steps, timing = deploy_avoiding(ck, args.seed, args.episodes, progress=False)
+        physics_s, physics_steps = physics_alone(steps)
+        timings.append(timing)
+        physics_times.append(physics_s)
     single_s = 0.0
     for e in range(args.single):
         t0 = time.perf_counter()
         _single_episode(ck, args.seed, e)
         single_s += time.perf_counter() - t0
+
+    ratios = [t["total_s"] / p for t, p in zip(timings, physics_times, strict=True)]
+
+    def median(key: str) -> float:
+        return float(np.median([t[key] for t in timings]))
+
     result = {
-        "episodes": args.episodes, "control_steps": timing["control_steps"],
-        "policy_calls": timing["policy_calls"], "batched_total_s": timing["total_s"],
-        "batched_policy_s": timing["policy_s"], "batched_env_s": timing["env_s"],
-        "batched_other_s": timing["other_s"], "physics_alone_s": physics_s,
+        "episodes": args.episodes, "repeats": args.repeats, "control_steps": timing["control_steps"],
+        "policy_calls": timing["policy_calls"], "batched_total_s": median("total_s"),
+        "batched_policy_s": median("policy_s"), "batched_env_s": median("env_s"),
+        "batched_other_s": median("other_s"), "physics_alone_s": float(np.median(physics_times)),
         "physics_steps_replayed": physics_steps,
-        "ratio_batched_to_physics": timing["total_s"] / physics_s,
+        "ratio_batched_to_physics": float(np.median(ratios)),
+        "ratio_each_repeat": [round(r, 3) for r in ratios],
         "single_s_per_episode": single_s / max(args.single, 1),
         "single_scaled_to_all_s": single_s / max(args.single, 1) * args.episodes,
     }

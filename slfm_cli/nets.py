@@ -11,14 +11,18 @@ from torch import nn
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish, x tanh(softplus(x)). Under autograd: torch's fused kernel. Without it (sampling):
-    the same function as x n / (n + 2), n = e^x (e^x + 2), which on CPU is several times faster
-    than torch's kernel, whose softplus takes slow paths for the large negative pre-activations
-    trained networks produce (differences ~1e-7)."""
+    the same function as x n / (n + 2), n = e^x (e^x + 2), which on CPU is ten times faster.
+
+    The clamp keeps e^x out of the subnormal range: trained networks produce pre-activations
+    far below -87, where e^x is subnormal and every following multiply takes a slow microcode
+    path. Below -80 the result is x e^-80 (about -1.8e-35 |x|) instead of about 2x e^x: both
+    vanish next to any activation of ordinary size.
+    """
     if torch.is_grad_enabled() and x.requires_grad:
         return F.mish(x)
-    e = torch.exp(x.clamp(max=20.0))
-    n = e * (e + 2.0)
-    return x * n / (n + 2.0)
+    e = x.clamp(-80.0, 20.0).exp_()
+    n = e.add(2.0).mul_(e)
+    return n.mul(x).div_(n.add_(2.0))
 
 
 class ResidualMLP(nn.Module):
@@ -31,7 +35,11 @@ class ResidualMLP(nn.Module):
         self.out = nn.Linear(width, d_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = mish(self.inp(x))
+        return self.trunk(self.inp(x))
+
+    def trunk(self, pre: torch.Tensor) -> torch.Tensor:
+        """Everything after the input layer's affine map, from that map's output."""
+        h = mish(pre)
         for layer in self.layers:
             h = h + mish(layer(h))
         return self.out(h)

@@ -96,6 +96,19 @@ def source_balance(log_pi: torch.Tensor) -> torch.Tensor:
     return (pbar * (torch.log(pbar.clamp_min(1e-12)) + math.log(k))).sum()
 
 
+def euler(v, x0: torch.Tensor, n_steps: int, return_path: bool = False):
+    """Integrate dx/dt = v(x, t) from x0 at t = 0 to t = 1 in n_steps equal steps.
+
+    Returns the end point and, when asked, the (n_steps + 1, ...) path including x0.
+    """
+    x, path = x0, [x0]
+    for i in range(n_steps):
+        x = x + v(x, i / n_steps) / n_steps
+        if return_path:
+            path.append(x)
+    return x, (torch.stack(path) if return_path else None)
+
+
 class FlowPolicy(nn.Module):
     """Base: a state encoder and one shared field v(x, t, s) over R^{d_a + d_g}.
 
@@ -155,6 +168,24 @@ class FlowPolicy(nn.Module):
         baseline's `field_condition` appends the handle to c."""
         feats = time_features(t, self.cfg.model.time_features)
         return self.field(torch.cat([x, feats, h], dim=-1))
+
+    def conditioned_velocity(self, cond: torch.Tensor):
+        """`velocity` as a function (x, t) -> v(x, t, cond) for a condition fixed along the path.
+
+        The same function (tested): the input layer's share for `cond`, most of that layer's
+        FLOPs, is computed once instead of at every Euler step.
+        """
+        inp = self.field.inp
+        n_xt = inp.in_features - cond.shape[1]
+        cond_term = F.linear(cond, inp.weight[:, n_xt:], inp.bias)
+        w_xt = inp.weight[:, :n_xt].t()
+        n_freq = self.cfg.model.time_features
+
+        def v(x: torch.Tensor, t: float) -> torch.Tensor:
+            feats = time_features(torch.tensor([t], dtype=x.dtype, device=x.device), n_freq)
+            return self.field.trunk(torch.addmm(cond_term, torch.cat([x, feats.expand(x.shape[0], -1)], -1), w_xt))
+
+        return v
 
     def lift(self, x0a: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """[x0a, lambda * tau]; with d_g = 0 the lift is empty."""
@@ -231,44 +262,32 @@ class FlowPolicy(nn.Module):
             z = torch.where(handle >= 0, handle, z)
         rows = torch.arange(B, device=obs.device)
         x0a = src.mu[rows, z] + src.sigma[rows, z][:, None] * eps
-        x = self.lift(x0a, src.tau[rows, z])
-        x_start = x
-        cond = self.field_condition(h, z)
-        n = self.cfg.model.n_steps
-        path = [x] if return_path else None
-        for i in range(n):
-            t = torch.full((B,), i / n, dtype=x.dtype, device=x.device)
-            x = x + self.velocity(x, t, cond) / n
-            if path is not None:
-                path.append(x)
-        return SampleOutput(action=x[:, : self.act_dim], handle=z, source=x_start, probs=probs,
-                            path=torch.stack(path) if path is not None else None)
+        x_start = self.lift(x0a, src.tau[rows, z])
+        x, path = euler(self.conditioned_velocity(self.field_condition(h, z)), x_start,
+                        self.cfg.model.n_steps, return_path)
+        return SampleOutput(action=x[:, : self.act_dim], handle=z, source=x_start, probs=probs, path=path)
 
 
-# Rows per policy evaluation in closed-loop rollouts. CPU GEMM kernels round a row's result
-# differently depending on the batch's row count and the row's place in a tail tile, so a
-# rollout evaluated in batches of varying size would not replay bit for bit. Evaluating in
-# blocks of exactly ROW_BLOCK rows (a multiple of every common micro-tile height: 4, 6, 8,
-# 12, 16, 24, 32, 48) makes each row's numbers independent of which other rows share its batch.
-ROW_BLOCK = 96
+# Rows per policy evaluation in closed-loop rollouts. CPU GEMM kernels (MKL here) take a
+# different path, with different rounding, for calls of very few rows (up to 11 rows measured),
+# so an episode alone would not replay bit for bit what it did inside a batch. Padding every call
+# to a multiple of ROW_TILE rows (at least ROW_TILE) keeps each row's numbers independent of which
+# and how many other rows share its call (tested), while a full batch runs as one large GEMM.
+ROW_TILE = 16
 
 
 def sample_rows(policy: FlowPolicy, obs: torch.Tensor, handle_u: torch.Tensor, eps: torch.Tensor,
                 handle: torch.Tensor | None = None) -> SampleOutput:
-    """`policy.sample` in fixed blocks of ROW_BLOCK rows (the last padded): batch-invariant."""
+    """`policy.sample` on rows padded to a multiple of ROW_TILE: batch-invariant."""
     n = obs.shape[0]
-    pad = (-n) % ROW_BLOCK
+    pad = (-n) % ROW_TILE
     if pad:
         idx = torch.cat([torch.arange(n), torch.full((pad,), n - 1, dtype=torch.long)])
         obs, handle_u, eps = obs[idx], handle_u[idx], eps[idx]
         handle = handle[idx] if handle is not None else None
-    outs = [policy.sample(obs[i:i + ROW_BLOCK], handle_u[i:i + ROW_BLOCK], eps[i:i + ROW_BLOCK],
-                          handle=None if handle is None else handle[i:i + ROW_BLOCK])
-            for i in range(0, n + pad, ROW_BLOCK)]
-    return SampleOutput(action=torch.cat([o.action for o in outs])[:n],
-                        handle=torch.cat([o.handle for o in outs])[:n],
-                        source=torch.cat([o.source for o in outs])[:n],
-                        probs=torch.cat([o.probs for o in outs])[:n], path=None)
+    out = policy.sample(obs, handle_u, eps, handle=handle)
+    return SampleOutput(action=out.action[:n], handle=out.handle[:n], source=out.source[:n],
+                        probs=out.probs[:n], path=None)
 
 
 class SLFMPolicy(FlowPolicy):

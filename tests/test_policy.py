@@ -15,6 +15,7 @@ from slfm_cli.policy import (
     SourceParams,
     TrainDraws,
     build_policy,
+    euler,
     floor_weights,
     inverse_cdf,
     mixture_log_prob,
@@ -283,6 +284,18 @@ def test_vectorised_over_handles(monkeypatch, k):
     assert torch.isfinite(out.total)
     assert calls == [(b * k, ACT_DIM + k)]  # one batched field call covers all K handles
     calls.clear()
+    conditioned = policy.conditioned_velocity
+
+    def counted_path(cond):
+        v = conditioned(cond)
+
+        def counted_v(x, t):
+            calls.append(x.shape)
+            return v(x, t)
+
+        return counted_v
+
+    monkeypatch.setattr(policy, "conditioned_velocity", counted_path)
     s = policy.sample(obs, draws.handle_u, draws.eps[:, 0], return_path=True)
     assert len(calls) == policy.cfg.model.n_steps and all(c == (b, ACT_DIM + k) for c in calls)
     assert s.action.shape == (b, ACT_DIM) and s.handle.shape == (b,) and s.source.shape == (b, ACT_DIM + k)
@@ -299,27 +312,44 @@ def test_euler_constant_field(monkeypatch, n_steps):
     c = torch.tensor([0.5, -1.25, 2.0, 0.25])
     times = []
 
-    def field(x, t, h):
-        times.append(t.clone())
+    def field(x, t):
+        times.append(t)
         return c.expand_as(x)
 
-    monkeypatch.setattr(policy, "velocity", field)
+    monkeypatch.setattr(policy, "conditioned_velocity", lambda cond: field)
     out = policy.sample(obs, draws.handle_u, draws.eps[:, 0], return_path=True)
     torch.testing.assert_close(out.path[-1], out.source + c, rtol=0, atol=1e-6)
     torch.testing.assert_close(out.action, out.source[:, :ACT_DIM] + c[:ACT_DIM], rtol=0, atol=1e-6)
     torch.testing.assert_close(out.path[0], out.source, rtol=0, atol=0)
-    assert [float(t[0]) for t in times] == pytest.approx([i / n_steps for i in range(n_steps)])
+    assert times == pytest.approx([i / n_steps for i in range(n_steps)])
 
 
 @pytest.mark.parametrize("n_steps", [1, 3, 10])
-def test_euler_linear_field(monkeypatch, n_steps):
-    policy = make_policy("slfm", k=2, n_steps=n_steps)
-    obs, _, draws, _ = batch(6)
-    monkeypatch.setattr(policy, "velocity", lambda x, t, h: -x)
-    out = policy.sample(obs, draws.handle_u, draws.eps[:, 0])
-    expected = out.source[:, :ACT_DIM] * (1 - 1 / n_steps) ** n_steps
-    torch.testing.assert_close(out.action, expected, rtol=1e-5, atol=1e-7)
-    assert out.path is None
+def test_euler_linear_field(n_steps):
+    x0 = torch.tensor([[1.0, -2.0], [0.5, 3.0]])
+    x, path = euler(lambda x, t: -x, x0, n_steps)
+    torch.testing.assert_close(x, x0 * (1 - 1 / n_steps) ** n_steps, rtol=1e-6, atol=1e-7)
+    assert path is None
+    # dx/dt = t integrates exactly to the left Riemann sum sum_i (i/n) / n = (n-1) / (2n)
+    x, path = euler(lambda x, t: torch.full_like(x, t), x0, n_steps, return_path=True)
+    torch.testing.assert_close(x, x0 + (n_steps - 1) / (2 * n_steps))
+    assert path.shape == (n_steps + 1, 2, 2) and torch.equal(path[0], x0)
+
+
+@pytest.mark.parametrize("method", ["slfm", "z-field", "fm"])
+def test_conditioned_velocity_is_the_field(method):
+    """The sampler's precomputed input layer computes the same v(x, t, c) as `velocity`."""
+    policy = make_policy(method, k=3)
+    obs, _, draws, _ = batch(7, k=3)
+    with torch.no_grad():
+        h = policy.encoder(obs)
+        z = torch.tensor([0, 1, 2, 0, 1, 2, 0]) % policy.n_handles
+        cond = policy.field_condition(h, z)
+        x = torch.randn(7, policy.act_dim + policy.lift_dim, generator=torch.Generator().manual_seed(3))
+        v = policy.conditioned_velocity(cond)
+        for t in (0.0, 0.3, 0.9):
+            expected = policy.velocity(x, torch.full((7,), t), cond)
+            torch.testing.assert_close(v(x, t), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_forced_handles_with_fixed_sources():

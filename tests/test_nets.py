@@ -1,0 +1,42 @@
+import torch
+import torch.nn.functional as F
+
+from slfm_cli.nets import ResidualMLP, mish
+
+
+def test_sampling_mish_is_mish_without_subnormals():
+    x = torch.cat([torch.linspace(-1000.0, 1000.0, 20001), torch.tensor([-87.5, -80.0, -79.9, 0.0, 20.0, 20.1])])
+    with torch.no_grad():
+        fast = mish(x)
+    reference = F.mish(x.double())
+    kept = x >= -80
+    torch.testing.assert_close(fast[kept].double(), reference[kept], rtol=2e-6, atol=1e-37)
+    # below the clamp: |x| e^-80 (about 1.8e-35 |x|) instead of about 2 |x| e^x
+    assert (fast[~kept].abs() <= 2e-35 * x[~kept].abs()).all() and (fast[~kept] <= 0).all()
+    tiny = torch.finfo(torch.float32).tiny
+    assert ((fast == 0) | (fast.abs() >= tiny)).all()  # nothing subnormal reaches the next layer
+
+
+def test_mish_under_autograd_is_torchs_kernel():
+    x = torch.linspace(-30.0, 30.0, 301, requires_grad=True)
+    y = mish(x)
+    torch.testing.assert_close(y, F.mish(x), rtol=0, atol=0)
+    y.sum().backward()
+    assert torch.isfinite(x.grad).all()
+
+
+def test_residual_mlp_trunk_after_input_layer():
+    torch.manual_seed(0)
+    net = ResidualMLP(5, 3, 16, 2)
+    x = torch.randn(4, 5)
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), net.trunk(net.inp(x)), rtol=0, atol=0)
+
+
+def test_heap_tuning_applies_on_glibc():
+    import platform
+
+    from slfm_cli.allocator import keep_heap_pages
+
+    applied = keep_heap_pages()
+    assert applied is (platform.libc_ver()[0] == "glibc")
