@@ -25,6 +25,13 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     return n.mul(x).div_(n.add_(2.0))
 
 
+def add_mish(h: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """h + mish(y) without autograd, bit-identical to it in two fewer passes; overwrites y."""
+    e = y.clamp(-80.0, 20.0).exp_()
+    n = e.add(2.0).mul_(e)
+    return h.addcdiv(y.mul_(n), n.add_(2.0))
+
+
 class ResidualMLP(nn.Module):
     """Linear in, `depth` residual Mish layers of `width`, linear out."""
 
@@ -41,7 +48,7 @@ class ResidualMLP(nn.Module):
         """Everything after the input layer's affine map, from that map's output."""
         h = mish(pre)
         for layer in self.layers:
-            h = h + mish(layer(h))
+            h = h + mish(layer(h)) if torch.is_grad_enabled() else add_mish(h, layer(h))
         return self.out(h)
 
 

@@ -1,7 +1,7 @@
 import torch
 import torch.nn.functional as F
 
-from slfm_cli.nets import ResidualMLP, mish
+from slfm_cli.nets import ResidualMLP, add_mish, mish
 
 
 def test_sampling_mish_is_mish_without_subnormals():
@@ -40,3 +40,15 @@ def test_heap_tuning_applies_on_glibc():
 
     applied = keep_heap_pages()
     assert applied is (platform.libc_ver()[0] == "glibc")
+
+
+def test_fused_residual_is_bit_identical():
+    g = torch.Generator().manual_seed(1)
+    h, y = torch.randn(64, 32, generator=g), torch.randn(64, 32, generator=g) * 50
+    with torch.no_grad():
+        assert torch.equal(add_mish(h, y.clone()), h + mish(y))
+    net = ResidualMLP(5, 3, 16, 2)
+    x = torch.randn(4, 5, generator=g)
+    with torch.no_grad():
+        sampled = net(x)
+    torch.testing.assert_close(sampled, net(x), rtol=1e-5, atol=1e-6)  # autograd path: torch's Mish
