@@ -20,7 +20,6 @@ import numpy as np
 
 from protocols.deploy import deploy_avoiding
 from slfm_cli import checkpoint
-from slfm_cli.allocator import keep_heap_pages
 from tasks.avoiding import AvoidingEnv, AvoidingPhysics
 
 
@@ -54,11 +53,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--repeats", type=int, default=5,
                         help="deployment / physics-alone pairs, run alternately; medians are reported")
-    parser.add_argument("--glibc-defaults", action="store_true",
-                        help="leave glibc's allocator settings alone (the slfm command tunes them)")
     args = parser.parse_args()
-    if not args.glibc_defaults:
-        keep_heap_pages()
     ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
     timings, physics_times = [], []
     for _ in range(args.repeats):

@@ -16,7 +16,6 @@ from pathlib import Path
 from protocols.deploy import deploy_avoiding
 from protocols.intervene import InterveneConfig, intervene, parse_pairs
 from slfm_cli import checkpoint
-from slfm_cli.allocator import keep_heap_pages
 
 
 def main() -> None:
@@ -25,11 +24,7 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=64)
     parser.add_argument("--episodes", type=int, default=480)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--glibc-defaults", action="store_true",
-                        help="leave glibc's allocator settings alone (the slfm command tunes them)")
     args = parser.parse_args()
-    if not args.glibc_defaults:
-        keep_heap_pages()
     ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
     _, _, free = deploy_avoiding(ck, args.seed, args.episodes, progress=False, keep_trajectories=False)
     cfg = InterveneConfig(pairs=parse_pairs("all", ck.cfg.model.n_handles), window=5, n_states=args.states,

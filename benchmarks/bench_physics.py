@@ -14,7 +14,6 @@ from concurrent.futures import ThreadPoolExecutor
 import mujoco
 import numpy as np
 
-from slfm_cli.allocator import keep_heap_pages
 from tasks.avoiding import CONTROL_SUBSTEPS, START, AvoidingPhysics
 
 
@@ -64,11 +63,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--envs", type=int, default=480)
     parser.add_argument("--steps", type=int, default=250)
-    parser.add_argument("--glibc-defaults", action="store_true",
-                        help="leave glibc's allocator settings alone (the slfm command tunes them)")
     args = parser.parse_args()
-    if not args.glibc_defaults:
-        keep_heap_pages()
     cmd = commands(args.envs, args.steps)
     n_physics_steps = args.envs * args.steps * CONTROL_SUBSTEPS
     print(f"{args.envs} envs x {args.steps} control steps x {CONTROL_SUBSTEPS} substeps")

@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from slfm_cli import config
-from slfm_cli.allocator import keep_heap_pages
 from slfm_cli.data import Normalizer
 from slfm_cli.policy import build_policy
 from slfm_cli.train import epoch_order, step_draws
@@ -29,11 +28,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--data", default="real", choices=["real", "scripted"])
     parser.add_argument("--estimator", default=None, choices=[None, "full", "sampled"])
-    parser.add_argument("--glibc-defaults", action="store_true",
-                        help="leave glibc's allocator settings alone (the slfm command tunes them)")
     args = parser.parse_args()
-    if not args.glibc_defaults:
-        keep_heap_pages()
     task = get_task("avoiding")
     overrides = {"data": {"source": args.data}}
     if args.estimator:

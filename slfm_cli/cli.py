@@ -237,9 +237,6 @@ def report(
 
 
 def main() -> None:
-    from slfm_cli.allocator import keep_heap_pages
-
-    keep_heap_pages()
     try:
         app()
     except KeyboardInterrupt:

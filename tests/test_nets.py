@@ -33,15 +33,6 @@ def test_residual_mlp_trunk_after_input_layer():
         torch.testing.assert_close(net(x), net.trunk(net.inp(x)), rtol=0, atol=0)
 
 
-def test_heap_tuning_applies_on_glibc():
-    import platform
-
-    from slfm_cli.allocator import keep_heap_pages
-
-    applied = keep_heap_pages()
-    assert applied is (platform.libc_ver()[0] == "glibc")
-
-
 def test_fused_residual_is_bit_identical():
     g = torch.Generator().manual_seed(1)
     h, y = torch.randn(64, 32, generator=g), torch.randn(64, 32, generator=g) * 50
