@@ -269,11 +269,13 @@ class FlowPolicy(nn.Module):
 
 
 # Rows per policy evaluation in closed-loop rollouts. CPU GEMM kernels (MKL here) take a
-# different path, with different rounding, for calls of very few rows (up to 11 rows measured),
-# so an episode alone would not replay bit for bit what it did inside a batch. Padding every call
-# to a multiple of ROW_TILE rows (at least ROW_TILE) keeps each row's numbers independent of which
-# and how many other rows share its call (tested), while a full batch runs as one large GEMM.
-ROW_TILE = 16
+# different path, with different rounding, for calls of very few rows (up to 11 rows on the
+# project's machine; every call size from 12 to 960 gave each row the same bits), so an episode
+# alone would not replay bit for bit what it did inside a batch. Every call is padded to a
+# multiple of ROW_TILE rows, which keeps each row's numbers independent of which and how many
+# other rows share its call (tested) while a full batch still runs as one large GEMM per layer.
+# 32 leaves a margin for CPUs whose small-call path reaches further.
+ROW_TILE = 32
 
 
 def sample_rows(policy: FlowPolicy, obs: torch.Tensor, handle_u: torch.Tensor, eps: torch.Tensor,
