@@ -20,16 +20,20 @@ def mish(x: torch.Tensor) -> torch.Tensor:
     """
     if torch.is_grad_enabled() and x.requires_grad:
         return F.mish(x)
-    e = x.clamp(-80.0, 20.0).exp_()
-    n = e.add(2.0).mul_(e)
+    n = _mish_n(x)
     return n.mul(x).div_(n.add_(2.0))
 
 
 def add_mish(h: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """h + mish(y) without autograd, bit-identical to it in two fewer passes; overwrites y."""
-    e = y.clamp(-80.0, 20.0).exp_()
-    n = e.add(2.0).mul_(e)
+    n = _mish_n(y)
     return h.addcdiv(y.mul_(n), n.add_(2.0))
+
+
+def _mish_n(x: torch.Tensor) -> torch.Tensor:
+    """n = e^x (e^x + 2) of the sampling Mish, with x clamped to [-80, 20] (see `mish`)."""
+    e = x.clamp(-80.0, 20.0).exp_()
+    return e.add(2.0).mul_(e)
 
 
 class ResidualMLP(nn.Module):

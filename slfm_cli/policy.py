@@ -127,16 +127,12 @@ class FlowPolicy(nn.Module):
         m = cfg.model
         self.cfg = cfg
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.n_handles = self.handle_count(cfg)
+        self.n_handles = m.n_handles if self.has_handles else 1  # a handle-free source is one component
         self.lift_dim = cfg.lift_dim
         self.encoder = ResidualMLP(obs_dim, m.width, m.width, m.depth)
         d_x = act_dim + self.lift_dim
         d_cond = m.width + self.condition_extra_dim()
         self.field = ResidualMLP(d_x + 1 + 2 * m.time_features + d_cond, d_x, m.width, m.depth)
-
-    @staticmethod
-    def handle_count(cfg: RunConfig) -> int:
-        return cfg.model.n_handles
 
     # --- pieces a variant overrides -------------------------------------------------
     def source(self, h: torch.Tensor) -> SourceParams:
@@ -331,10 +327,6 @@ class FMPolicy(FlowPolicy):
     has_handles = False
     learns_source = False
 
-    @staticmethod
-    def handle_count(cfg: RunConfig) -> int:
-        return 1
-
     def source(self, h: torch.Tensor) -> SourceParams:
         B = h.shape[0]
         zeros = h.new_zeros
@@ -347,10 +339,6 @@ class CPDPolicy(SLFMPolicy):
 
     has_handles = False
     uses_fixed_source = False
-
-    @staticmethod
-    def handle_count(cfg: RunConfig) -> int:
-        return 1
 
 
 class ZFieldPolicy(SLFMPolicy):
