@@ -9,6 +9,7 @@ from pathlib import Path
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+from cli_errors import single_error
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
@@ -117,16 +118,6 @@ def test_deploy_seed_changes_samples(runs, tmp_path):
     a = pd.read_parquet(results / "crossing_samples-slfm-s1.parquet")
     b = pd.read_parquet(tmp_path / "crossing_samples-slfm-s1-e9.parquet")  # the eval seed is in the name
     assert not a[a.kind == "free"].a_x.equals(b[b.kind == "free"].a_x)
-
-
-def single_error(result, *needles):
-    assert result.exit_code != 0
-    assert isinstance(result.exception, SystemExit), result.exception  # not an uncaught traceback
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    for needle in needles:
-        assert needle in lines[0]
-    return lines[0]
 
 
 @pytest.mark.parametrize("args,needle", [

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 import pyarrow.parquet as pq
 import pytest
+from cli_errors import single_error
 from typer.testing import CliRunner
 
 from protocols.deploy import deploy_avoiding
@@ -137,9 +138,5 @@ def test_cli_deploy_and_report(runs, tmp_path):
 def test_cli_deploy_refuses_a_crossing_checkpoint(runs, tmp_path):
     result = invoke("deploy", "--checkpoint", runs["crossing"], "--out", tmp_path, "--task", "avoiding",
                     "--episodes", 4, "--no-progress")
-    assert result.exit_code != 0
-    assert isinstance(result.exception, SystemExit), result.exception
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    assert "crossing" in lines[0] and "avoiding" in lines[0]
+    single_error(result, "crossing", "avoiding")
     assert not list(tmp_path.glob("*.parquet"))

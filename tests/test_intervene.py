@@ -7,6 +7,7 @@ import itertools
 import numpy as np
 import pandas as pd
 import pytest
+from cli_errors import single_error
 from typer.testing import CliRunner
 
 import protocols.intervene as iv_mod
@@ -68,14 +69,6 @@ def test_parse_pairs_rejects(text):
         parse_pairs(text, 4)
     message = str(err.value)
     assert message and "\n" not in message and message.startswith("--pairs")
-
-
-def single_error(result):
-    assert result.exit_code != 0
-    assert isinstance(result.exception, SystemExit), result.exception
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    return lines[0]
 
 
 @pytest.mark.parametrize("args,needle", [
