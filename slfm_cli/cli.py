@@ -82,7 +82,7 @@ def train(
         if epochs is not None:
             overrides.setdefault("train", {})["epochs"] = epochs
         toml = config_mod.load_toml(config) if config else None
-        cfg = config_mod.build(task, method, seed, t.defaults(), preset, toml, overrides)
+        cfg = t.resolve(config_mod.build(task, method, seed, t.defaults(), preset, toml, overrides), data)
         model_file = out / "model.safetensors"
         if model_file.exists() and not resume:
             _fail(f"{out} already holds a checkpoint; pass --resume to continue it or choose another --out")

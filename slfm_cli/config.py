@@ -14,6 +14,10 @@ from pathlib import Path
 from typing import Any
 
 METHODS = ("slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling", "z-field")
+# Avoiding simulators. "auto" resolves, when a run starts, to "d3il" if D3IL's model files are
+# under the data root and to "pointmass" otherwise; a checkpoint always stores the resolved name.
+BACKENDS = ("d3il", "pointmass")
+L3_RADII = (0.025, 0.03)  # D3IL's released level-3 obstacle radius; the one the recordings fit
 ESTIMATORS = ("full", "sampled")
 
 
@@ -65,9 +69,17 @@ class DataConfig:
     normalize_actions: bool = True
     n_samples: int = 4096  # generated tasks only
     variant: str = "default"  # task variant
-    resimulate: bool = True  # avoiding: actual positions re-simulated through our physics
+    # avoiding, pointmass backend only: actual positions re-simulated through the point mass
+    # (the recordings are Panda positions; on the d3il backend they are used as recorded)
+    resimulate: bool = True
     source: str = "real"  # avoiding: "real" (D3IL pickles) or "scripted"
     n_demos: int = 96  # scripted demonstrator only
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    backend: str = "auto"  # "d3il" | "pointmass" | "auto" (resolved at train time) | "none" (no simulator)
+    l3_radius: float = 0.025  # level-3 obstacle radius: 0.025 released D3IL, 0.03 the recordings
 
 
 @dataclass(frozen=True)
@@ -90,6 +102,7 @@ class RunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
+    env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
 
     @property
@@ -106,7 +119,16 @@ class RunConfig:
 
 
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "paper": {},
+    # The paper's appendix (D3IL Avoiding): K = 4, d_g = K, a fixed isotropic source scale
+    # sigma_iso = 1.0, floor 0.25, anchor/balance 0.3/0.01, 10 Euler steps, encoder, shared
+    # field and source heads all six 256-wide residual Mish layers, 2000 epochs, the full sum
+    # over handles. Every value is spelled out so later changes of the defaults leave it alone.
+    "paper": {
+        "model": {"n_handles": 4, "lift_dim": 0, "sigma_iso": 1.0, "width": 256, "depth": 6, "head_depth": 6,
+                  "n_steps": 10},
+        "loss": {"alpha": 0.25, "beta": 0.3, "balance": 0.01, "estimator": "full"},
+        "train": {"epochs": 2000},
+    },
     # Lighter networks and the one-handle estimator: about K times less field work per step.
     "cpu": {
         "model": {"width": 256, "depth": 3, "head_depth": 1},
@@ -115,7 +137,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     },
 }
 
-_SECTIONS = {"model": ModelConfig, "loss": LossConfig, "data": DataConfig, "train": TrainConfig}
+_SECTIONS = {"model": ModelConfig, "loss": LossConfig, "data": DataConfig, "env": EnvConfig,
+             "train": TrainConfig}
 
 
 def _merge(base: dict, update: dict, where: str) -> dict:
@@ -212,8 +235,10 @@ def build(
 
 
 def validate(cfg: RunConfig) -> None:
-    m, loss, data, train = cfg.model, cfg.loss, cfg.data, cfg.train
+    m, loss, data, train, env = cfg.model, cfg.loss, cfg.data, cfg.train, cfg.env
     checks = [
+        (env.backend in (*BACKENDS, "auto", "none"), f"env.backend must be one of {', '.join(BACKENDS)} or auto"),
+        (env.l3_radius in L3_RADII, f"env.l3_radius must be one of {L3_RADII}"),
         (cfg.method in METHODS, f"unknown method '{cfg.method}' (choose from {', '.join(METHODS)})"),
         (m.n_handles >= 1, "model.n_handles must be >= 1"),
         (m.lift_dim == 0 or m.lift_dim >= m.n_handles, "model.lift_dim must be 0 (= K) or >= n_handles"),

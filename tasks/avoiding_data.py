@@ -50,12 +50,22 @@ class Demo:
         return self.obs.shape[0]
 
 
-def avoiding_data_dir(data_root=None) -> Path:
-    """The folder of D3IL Avoiding pickles under data_root, $SLFM_DATA or <repo>/../shared/data."""
+def resolve_data_root(data_root=None) -> Path:
+    """data_root, else $SLFM_DATA, else <repo>/../shared/data."""
     if data_root is None:
         repo = Path(__file__).resolve().parents[1]
         data_root = os.environ.get("SLFM_DATA") or repo.parent / "shared" / "data"
-    return Path(data_root) / "d3il" / "avoiding" / "data"
+    return Path(data_root)
+
+
+def avoiding_data_dir(data_root=None) -> Path:
+    """The folder of D3IL Avoiding pickles under the data root."""
+    return resolve_data_root(data_root) / "d3il" / "avoiding" / "data"
+
+
+def d3il_models_dir(data_root=None) -> Path:
+    """D3IL's MuJoCo model files (its environments/d3il/models/) under the data root."""
+    return resolve_data_root(data_root) / "d3il" / "models"
 
 
 def _demo_from_rows(name: str, commanded: np.ndarray, positions: np.ndarray) -> Demo:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,23 @@ class AvoidingTask:
         # A 3-frame history consistent with the simulator (re-simulated actual positions)
         # is what gave route diversity in early runs; 4-step chunks executed open-loop.
         return {"data": {"obs_history": 3, "action_chunk": 4, "execute_steps": 4, "resimulate": True}}
+
+    def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
+        """The config with env.backend resolved ("auto" -> d3il when D3IL's model files are found)."""
+        from tasks.avoiding_data import d3il_models_dir
+
+        backend = cfg.env.backend
+        if backend == "auto":
+            backend = "d3il" if d3il_models_dir(data_root).is_dir() else "pointmass"
+        if backend == "none":
+            raise ConfigError("env.backend 'none' has no Avoiding simulator (choose d3il | pointmass)")
+        if backend == "d3il" and cfg.data.source == "scripted":
+            raise ConfigError("data.source=scripted is generated on the point mass: use env.backend=pointmass")
+        data = cfg.data
+        if backend == "d3il":
+            # the recordings are the Panda's own positions: nothing to re-simulate
+            data = dataclasses.replace(data, resimulate=False)
+        return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, backend=backend), data=data)
 
     def demos(self, cfg: RunConfig, data_root: Path | None):
         from tasks.avoiding_data import avoiding_data_dir, load_avoiding_demos, scripted_demos

@@ -17,5 +17,8 @@ class Task(Protocol):
     def defaults(self) -> dict[str, Any]:
         """Config overrides (same nesting as RunConfig) that this task trains with by default."""
 
+    def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
+        """cfg with whatever the task decides when a run starts (e.g. the simulator backend)."""
+
     def dataset(self, cfg: RunConfig, data_root: Path | None) -> Dataset:
         """Training pairs built with cfg.data's history and chunking (un-normalised)."""

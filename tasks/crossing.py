@@ -76,8 +76,12 @@ class CrossingTask:
                       "fixed_means": SOURCES.tolist(), "fixed_sigma": SOURCE_SIGMA},
             "loss": {"coupling": "labels", "alpha": 0.0},
             "data": {"normalize_obs": False, "normalize_actions": False, "n_samples": 4096},
+            "env": {"backend": "none"},
             "train": {"epochs": 300, "batch_size": 512, "checkpoint_every": 100},
         }
+
+    def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
+        return cfg
 
     def dataset(self, cfg: RunConfig, data_root: Path | None) -> Dataset:
         if cfg.data.variant not in VARIANTS:

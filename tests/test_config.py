@@ -25,7 +25,6 @@ def test_layering_precedence():
     cpu = build(preset="cpu")
     assert cpu.model.depth == 3 and cpu.model.width == 256 and cpu.model.head_depth == 1
     assert cpu.loss.estimator == "sampled" and cpu.train.epochs == 1000 and cpu.train.batch_size == 512
-    assert build(preset="paper") == base
     # TOML beats the preset; CLI overrides beat TOML
     toml = {"model": {"width": 32}, "train": {"epochs": 7}}
     t = build(preset="cpu", toml=toml)
@@ -33,6 +32,27 @@ def test_layering_precedence():
     o = build(preset="cpu", toml=toml, overrides={"model": {"width": 8}})
     assert o.model.width == 8 and o.train.epochs == 7
     assert build(seed=5, method="fm").seed == 5
+
+
+def test_paper_preset_is_the_appendix():
+    """--preset paper on Avoiding equals the paper's appendix, value by value."""
+    from tasks.avoiding_task import AvoidingTask
+
+    cfg = build(task="avoiding", task_defaults=AvoidingTask().defaults(), preset="paper")
+    m, loss, train = cfg.model, cfg.loss, cfg.train
+    assert m.n_handles == 4 and cfg.lift_dim == 4  # K = 4, d_g = K
+    assert m.sigma_iso == 1.0  # fixed isotropic source scale
+    assert loss.alpha == 0.25 and loss.beta == 0.3 and loss.balance == 0.01  # floor, anchor, balance
+    assert m.n_steps == 10  # Euler steps
+    assert m.width == 256 and m.depth == 6 and m.head_depth == 6  # encoder, field, source heads
+    assert loss.estimator == "full"  # the full sum over handles
+    assert train.epochs == 2000
+    # the cpu preset differs exactly where the README says
+    cpu = build(task="avoiding", task_defaults=AvoidingTask().defaults(), preset="cpu")
+    diff = {(s, k) for s in ("model", "loss", "train") for k, v in dataclasses.asdict(getattr(cfg, s)).items()
+            if dataclasses.asdict(getattr(cpu, s))[k] != v}
+    assert diff == {("model", "sigma_iso"), ("model", "depth"), ("model", "head_depth"), ("loss", "estimator"),
+                    ("train", "epochs"), ("train", "batch_size")}
 
 
 def test_toml_file(tmp_path):
@@ -122,5 +142,7 @@ def test_zero_samples_is_rejected():
 
 
 def test_presets_only_name_real_keys():
+    from tasks.avoiding_task import AvoidingTask
+
     for name in PRESETS:
-        build(preset=name)
+        build(task="avoiding", task_defaults=AvoidingTask().defaults(), preset=name)
