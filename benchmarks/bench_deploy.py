@@ -20,7 +20,8 @@ import numpy as np
 
 from protocols.deploy import deploy_avoiding
 from slfm_cli import checkpoint
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics
+from tasks.avoiding import AvoidingEnv
+from tasks.avoiding_pointmass import PointMassPhysics
 
 
 def physics_alone(steps) -> tuple[float, int]:
@@ -32,7 +33,7 @@ def physics_alone(steps) -> tuple[float, int]:
     ep, st = steps.episode.to_numpy(), steps.step.to_numpy()
     commanded[st, ep, 0], commanded[st, ep, 1] = steps.des_x.to_numpy(), steps.des_y.to_numpy()
     live[st, ep] = True
-    physics = AvoidingPhysics(nthread=2)
+    physics = PointMassPhysics(nthread=2)
     env = AvoidingEnv(n, physics)
     previous = env.commanded()
     start = time.perf_counter()
@@ -89,7 +90,7 @@ def main() -> None:
 def _single_episode(ck, seed: int, episode: int) -> None:
     from protocols.rollout import Rollouts
 
-    physics = AvoidingPhysics(nthread=1)
+    physics = PointMassPhysics(nthread=1)
     try:
         runner = Rollouts(ck, seed, AvoidingEnv(1, physics))
         runner.run(runner.initial(np.array([episode])))

@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 import mujoco
 import numpy as np
 
-from tasks.avoiding import CONTROL_SUBSTEPS, START, AvoidingPhysics
+from tasks.avoiding_pointmass import CONTROL_SUBSTEPS, START, PointMassPhysics
 
 
 def commands(n_envs: int, n_steps: int) -> np.ndarray:
@@ -27,7 +27,7 @@ def commands(n_envs: int, n_steps: int) -> np.ndarray:
 
 
 def time_rollout(nthread: int, cmd: np.ndarray) -> float:
-    physics = AvoidingPhysics(nthread=nthread)
+    physics = PointMassPhysics(nthread=nthread)
     states = physics.initial_states(cmd.shape[1])
     start = time.perf_counter()
     for c in cmd:
@@ -38,7 +38,7 @@ def time_rollout(nthread: int, cmd: np.ndarray) -> float:
 
 
 def time_python_threads(nthread: int, cmd: np.ndarray) -> float:
-    model = AvoidingPhysics(nthread=1).model
+    model = PointMassPhysics(nthread=1).model
     n_envs = cmd.shape[1]
     shards = np.array_split(np.arange(n_envs), nthread)
     datas = [[mujoco.MjData(model) for _ in shard] for shard in shards]

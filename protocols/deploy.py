@@ -8,33 +8,30 @@ import numpy as np
 import pandas as pd
 
 from slfm_cli.checkpoint import Checkpoint
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics, route_string
+from tasks.avoiding import AvoidingEnv, route_string
 
 from .rollout import CallLog, Rollouts, StepLog
 
 
-def deploy_avoiding(ck: Checkpoint, seed: int, n_episodes: int, progress: bool = True,
-                    keep_trajectories: bool = True, nthread: int = 2):
-    """Run n_episodes free rollouts together; returns (episodes, steps, timing)."""
+def deploy_avoiding(ck: Checkpoint, seed: int, n_episodes: int, physics, progress: bool = True,
+                    keep_trajectories: bool = True):
+    """Run n_episodes free rollouts together on a backend's physics; returns (episodes, steps, timing)."""
     t_start = time.perf_counter()
-    physics = AvoidingPhysics(nthread=nthread)
-    try:
-        env = AvoidingEnv(n_episodes, physics)
-        runner = Rollouts(ck, seed, env)
-        state = runner.initial(np.arange(n_episodes))
-        calls, steps = CallLog(), (StepLog() if keep_trajectories else None)
-        with _bar(progress, n_episodes) as (bar, task):
-            state = runner.run(state, calls_log=calls, steps_log=steps,
-                               on_step=lambda live: bar.update(task, completed=n_episodes - live))
-    finally:
-        physics.close()
+    env = AvoidingEnv(n_episodes, physics)
+    runner = Rollouts(ck, seed, env)
+    state = runner.initial(np.arange(n_episodes))
+    calls, steps = CallLog(), (StepLog() if keep_trajectories else None)
+    with _bar(progress, n_episodes) as (bar, task):
+        state = runner.run(state, calls_log=calls, steps_log=steps,
+                           on_step=lambda live: bar.update(task, completed=n_episodes - live))
     env_state = state.env
     routes = [route_string(d) for d in env_state.route_digits]
     call_df = calls.frame()
     handles = call_df.sort_values(["episode", "call"]).groupby("episode").handle.apply(list)
     episodes = pd.DataFrame({
-        "method": ck.cfg.method, "seed": ck.cfg.seed, "eval_seed": seed,
-        "episode": np.arange(n_episodes), "success": env_state.success, "collision": env_state.collision,
+        "method": ck.cfg.method, "seed": ck.cfg.seed, "eval_seed": seed, "backend": physics.name,
+        "l3_radius": physics.l3_radius, "episode": np.arange(n_episodes), "success": env_state.success,
+        "collision": env_state.collision,
         "steps": env_state.steps, "route": routes, "n_calls": state.calls,
         "handles": [np.asarray(handles.get(e, []), dtype=np.int16) for e in range(n_episodes)],
     })

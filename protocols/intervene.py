@@ -36,7 +36,7 @@ import pandas as pd
 from slfm_cli.checkpoint import Checkpoint
 from slfm_cli.config import ConfigError
 from slfm_cli.tables import read_table, write_table
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics, route_string
+from tasks.avoiding import AvoidingEnv, route_string
 
 from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog
 
@@ -83,7 +83,7 @@ def intervention_kind(ck: Checkpoint) -> tuple[str, str]:
     return ("change_z" if ck.cfg.method == "z-field" else "change_handle"), "same_handle"
 
 
-def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics: AvoidingPhysics,
+def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics,
                         timing: dict | None = None) -> pd.DataFrame:
     """Decision calls of free episodes 0..candidates-1; each episode is advanced one policy call
     at a time and dropped as soon as its decision call is found or it can no longer have one
@@ -130,7 +130,7 @@ def _separation(pos_a: np.ndarray, pos_b: np.ndarray) -> float:
     return float(np.linalg.norm(pad(pos_a) - pad(pos_b), axis=1).mean())
 
 
-def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physics: AvoidingPhysics,
+def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physics,
               runner_timing: dict | None = None) -> pd.DataFrame:
     K = ck.cfg.model.n_handles
     changed, control = intervention_kind(ck)
@@ -179,47 +179,47 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
     return pd.DataFrame(out)
 
 
-def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, progress: bool = True) -> tuple[
-        Path, dict]:
-    """Run the protocol with resumable parts under out_dir; returns the final table's path and timing."""
+def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, physics, progress: bool = True
+              ) -> tuple[Path, dict]:
+    """Run the protocol on a backend's physics with resumable parts under out_dir; returns the final
+    table's path and timing."""
     import time
 
     t0 = time.perf_counter()
     parts = out_dir / f".intervene-{tag}"
     parts.mkdir(parents=True, exist_ok=True)
-    args = {"intervene": cfg.to_dict(), "checkpoint_config": ck.cfg.to_dict(), "epoch": ck.epoch}
+    args = {"intervene": cfg.to_dict(), "checkpoint_config": ck.cfg.to_dict(), "epoch": ck.epoch,
+            "backend": physics.name, "l3_radius": physics.l3_radius}
     args_file = parts / "args.json"
     if args_file.exists():
         if json.loads(args_file.read_text()) != json.loads(json.dumps(args)):
             raise ConfigError(f"{parts} holds parts of a run with other arguments; remove it or use another --out")
     else:
         args_file.write_text(json.dumps(args, sort_keys=True))
-    physics = AvoidingPhysics(nthread=2)
     timing: dict = {}
-    try:
-        states_file = parts / "states.parquet"
-        if states_file.exists():
-            states = read_table(states_file)[0]
-        else:
-            states = find_matched_states(ck, cfg, physics, timing)
-            write_table(states, states_file, "intervene_states", ck.cfg.to_dict())
-        if len(states) == 0:
-            raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
-        chunks = [states.iloc[i:i + cfg.chunk] for i in range(0, len(states), cfg.chunk)]
-        from rich.progress import Progress
+    states_file = parts / "states.parquet"
+    if states_file.exists():
+        states = read_table(states_file)[0]
+    else:
+        states = find_matched_states(ck, cfg, physics, timing)
+        write_table(states, states_file, "intervene_states", ck.cfg.to_dict())
+    if len(states) == 0:
+        raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
+    chunks = [states.iloc[i:i + cfg.chunk] for i in range(0, len(states), cfg.chunk)]
+    from rich.progress import Progress
 
-        with Progress(disable=not progress) as bar:
-            task = bar.add_task("matched states", total=len(states))
-            for i, chunk in enumerate(chunks):
-                part = parts / f"part-{i:04d}.parquet"
-                if not part.exists():
-                    write_table(run_chunk(ck, cfg, chunk, physics, timing), part, "intervene_part",
-                                ck.cfg.to_dict())
-                bar.update(task, advance=len(chunk))
-    finally:
-        physics.close()
+    with Progress(disable=not progress) as bar:
+        task = bar.add_task("matched states", total=len(states))
+        for i, chunk in enumerate(chunks):
+            part = parts / f"part-{i:04d}.parquet"
+            if not part.exists():
+                write_table(run_chunk(ck, cfg, chunk, physics, timing), part, "intervene_part",
+                            ck.cfg.to_dict())
+            bar.update(task, advance=len(chunk))
     table = pd.concat([read_table(parts / f"part-{i:04d}.parquet")[0] for i in range(len(chunks))],
                       ignore_index=True)
+    table.insert(0, "l3_radius", physics.l3_radius)
+    table.insert(0, "backend", physics.name)
     table.insert(0, "seed", ck.cfg.seed)
     table.insert(0, "method", ck.cfg.method)
     timing["total_s"] = time.perf_counter() - t0

@@ -54,6 +54,26 @@ def _parse_sets(items: list[str]) -> dict:
     return out
 
 
+BackendOpt = Annotated[str | None, typer.Option(
+    help="avoiding: simulator backend d3il | pointmass (default: the checkpoint's).")]
+L3RadiusOpt = Annotated[float | None, typer.Option(
+    help="avoiding: level-3 obstacle radius 0.025 (released D3IL) | 0.03 (default: the checkpoint's).")]
+AllowChangeOpt = Annotated[bool, typer.Option(
+    help="avoiding: allow evaluating on another backend than the checkpoint was trained on.")]
+DataOpt = Annotated[Path | None, typer.Option(help="Data root (holds d3il/); default $SLFM_DATA.")]
+
+
+def _avoiding_physics(cfg, backend: str | None, l3_radius: float | None, allow_backend_change: bool,
+                      data: Path | None):
+    """The physics an Avoiding evaluation of cfg's checkpoint runs on, and the tag suffix naming it."""
+    from tasks.avoiding import evaluation_backend, make_physics
+
+    name, radius = evaluation_backend(cfg.env.backend, cfg.env.l3_radius, backend, l3_radius, allow_backend_change)
+    trained = "pointmass" if cfg.env.backend == "auto" else cfg.env.backend
+    suffix = ("" if name == trained else f"-on-{name}") + ("" if radius == cfg.env.l3_radius else f"-r{radius:g}")
+    return make_physics(name, radius, data), suffix
+
+
 @app.command()
 def train(
     task: Annotated[str, typer.Option(help="Task name: crossing | avoiding.")] = "crossing",
@@ -104,6 +124,10 @@ def deploy(
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
     trajectories: Annotated[bool, typer.Option(help="avoiding: also write per-step positions.")] = True,
+    backend: BackendOpt = None,
+    l3_radius: L3RadiusOpt = None,
+    allow_backend_change: AllowChangeOpt = False,
+    data: DataOpt = None,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
     """Free deployment of a trained policy; writes per-sample / per-episode Parquet tables."""
@@ -128,9 +152,14 @@ def deploy(
         else:
             from protocols.deploy import deploy_avoiding
 
-            episodes_df, steps_df, timing = deploy_avoiding(ck, eval_seed, episodes, progress=progress,
-                                                            keep_trajectories=trajectories)
-            extra["timing"] = timing
+            physics, suffix = _avoiding_physics(cfg, backend, l3_radius, allow_backend_change, data)
+            tag += suffix
+            try:
+                episodes_df, steps_df, timing = deploy_avoiding(ck, eval_seed, episodes, physics, progress=progress,
+                                                                keep_trajectories=trajectories)
+            finally:
+                physics.close()
+            extra.update(timing=timing, backend=physics.name, l3_radius=physics.l3_radius)
             write_table(episodes_df, out / f"avoiding_episodes-{tag}.parquet", "avoiding_episodes",
                         cfg.to_dict(), extra)
             if trajectories:
@@ -154,6 +183,10 @@ def intervene(
     candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
     chunk: Annotated[int, typer.Option(help="Matched states per resumable part.")] = 16,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
+    backend: BackendOpt = None,
+    l3_radius: L3RadiusOpt = None,
+    allow_backend_change: AllowChangeOpt = False,
+    data: DataOpt = None,
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
     """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
@@ -176,10 +209,69 @@ def intervene(
                               n_states=states, entropy_threshold=entropy_threshold, candidates=candidates,
                               chunk=chunk, seed=eval_seed)
         tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
-        target, timing = run_intervene(ck, cfg, out, tag, progress=progress)
+        physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
+        try:
+            target, timing = run_intervene(ck, cfg, out, tag + suffix, physics, progress=progress)
+        finally:
+            physics.close()
     except _known_errors() as exc:
         _fail(str(exc))
     typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
+
+
+@app.command()
+def replay(
+    out: Annotated[Path, typer.Option(help="Folder for the replay tables.")],
+    task: Annotated[str, typer.Option(help="Task: avoiding.")] = "avoiding",
+    setpoints: Annotated[Path | None, typer.Option(
+        help="Parquet of absolute commanded positions: columns episode, step, des_x, des_y.")] = None,
+    demos: Annotated[bool, typer.Option(help="Replay the recorded setpoints of the data root's demonstrations.")
+                     ] = False,
+    backend: Annotated[str, typer.Option(help="d3il | pointmass | auto (d3il when its model files are found).")
+                       ] = "auto",
+    l3_radius: Annotated[float, typer.Option(help="Level-3 obstacle radius: 0.025 (released) | 0.03.")] = 0.025,
+    data: DataOpt = None,
+) -> None:
+    """Run commanded-position sequences open-loop from reset on an Avoiding backend (one batch)."""
+    try:
+        from slfm_cli.config import BACKENDS, L3_RADII, ConfigError
+        from slfm_cli.tables import write_table
+
+        if task != "avoiding":
+            raise ConfigError(f"replay supports --task avoiding only, not '{task}'")
+        if (setpoints is None) == (not demos):
+            raise ConfigError("give exactly one of --setpoints FILE.parquet and --demos")
+        if backend not in (*BACKENDS, "auto"):
+            raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)} or auto, got '{backend}'")
+        if l3_radius not in L3_RADII:
+            raise ConfigError(f"--l3-radius must be one of {L3_RADII}, got {l3_radius}")
+        from protocols.replay import read_setpoints, setpoints_from_table
+        from protocols.replay import replay as run_replay
+        from tasks.avoiding import make_physics
+        from tasks.avoiding_data import avoiding_data_dir, d3il_models_dir, load_avoiding_demos
+
+        if backend == "auto":
+            backend = "d3il" if d3il_models_dir(data).is_dir() else "pointmass"
+        if demos:
+            loaded = load_avoiding_demos(avoiding_data_dir(data))
+            names, sequences, source = [d.name for d in loaded], [d.commanded for d in loaded], "demos"
+        else:
+            episodes, sequences = setpoints_from_table(read_setpoints(setpoints))
+            names, source = [str(e) for e in episodes], setpoints.stem
+        physics = make_physics(backend, l3_radius, data)
+        try:
+            steps_df, episodes_df = run_replay(physics, sequences)
+        finally:
+            physics.close()
+        episodes_df.insert(1, "name", names)
+        tag = f"{source}-{backend}-r{l3_radius:g}"
+        extra = {"backend": backend, "l3_radius": l3_radius, "source": str(setpoints) if setpoints else "demos"}
+        write_table(steps_df, out / f"replay_steps-{tag}.parquet", "replay_steps", None, extra)
+        write_table(episodes_df, out / f"replay_episodes-{tag}.parquet", "replay_episodes", None, extra)
+    except _known_errors() as exc:
+        _fail(str(exc))
+    typer.echo(f"replayed {len(episodes_df)} sequences on {backend}: success {episodes_df.success.mean():.3f}, "
+               f"collisions {int(episodes_df.collision.sum())} -> {out}")
 
 
 @app.command()

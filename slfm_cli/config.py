@@ -200,6 +200,27 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     return cfg
 
 
+def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any]) -> str:
+    """The preset whose model/loss/train values a stored config carries ("default", a preset name,
+    or "custom"), so tables made before configs named their preset are labelled too."""
+    if not config:
+        return "custom"
+    sections = ("model", "loss", "train")
+
+    def values(d):
+        return {s: {k: v for k, v in d.get(s, {}).items() if k not in ("device", "threads")} for s in sections}
+
+    stored = values(config)
+    for name in (None, *PRESETS):
+        try:
+            candidate = build(config.get("task", "crossing"), config.get("method", "slfm"), 0, task_defaults, name)
+        except ConfigError:
+            continue
+        if values(json.loads(candidate.to_json())) == json.loads(json.dumps(stored)):
+            return name or "default"
+    return "custom"
+
+
 def load_toml(path: Path) -> dict[str, Any]:
     try:
         with open(path, "rb") as fh:

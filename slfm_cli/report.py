@@ -22,11 +22,31 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
             kind = table_kind(path)
             if kind is None or kind == "train_log":
                 continue
-            df, _ = read_table(path)
+            df, meta = read_table(path)
+            if kind.startswith("avoiding_"):
+                df = _label_avoiding_rows(df, meta)
             found.setdefault(kind, []).append(df)
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
     return {k: pd.concat(v, ignore_index=True) for k, v in found.items()}
+
+
+def _label_avoiding_rows(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
+    """Backend, obstacle radius and preset of every Avoiding row, so no report row mixes them.
+
+    Tables written before backends existed were all made on the point mass.
+    """
+    from tasks.avoiding_task import AvoidingTask
+
+    from .config import preset_of
+
+    df = df.copy()
+    if "backend" not in df.columns:
+        df["backend"] = meta.get("backend", "pointmass")
+    if "l3_radius" not in df.columns:
+        df["l3_radius"] = meta.get("l3_radius", 0.025)
+    df["preset"] = preset_of(meta.get("config"), AvoidingTask().defaults())
+    return df
 
 
 def _ordered(methods) -> list[str]:

@@ -26,43 +26,61 @@ def _fmt(values: np.ndarray) -> str:
     return f"{values.mean():.3f} ± {values.std(ddof=1):.3f}"
 
 
+GROUP = ["backend", "l3_radius", "preset"]  # a report row never mixes these
+BACKEND_LABELS = {"d3il": "D3IL Panda", "pointmass": "point-mass surrogate"}
+
+
 def per_seed(episodes: pd.DataFrame) -> pd.DataFrame:
-    from tasks.avoiding import route_entropy
+    from tasks.avoiding import D3IL_EVAL_MAX_STEPS, route_entropy
 
     rows = []
-    for (method, seed), g in episodes.groupby(["method", "seed"]):
+    for (*group, method, seed), g in episodes.groupby([*GROUP, "method", "seed"]):
         ok = g.success.to_numpy(bool)
-        rows.append({"method": method, "seed": seed, "episodes": len(g), "success": ok.mean(),
-                     "collision": g.collision.mean(), "entropy": route_entropy(g.route.tolist(), ok),
-                     "routes": g[ok].route.nunique()})
+        in_horizon = ok & (g.steps.to_numpy() <= D3IL_EVAL_MAX_STEPS)
+        rows.append({**dict(zip(GROUP, group, strict=True)), "method": method, "seed": seed, "episodes": len(g),
+                     "success": ok.mean(), "success_149": in_horizon.mean(), "collision": g.collision.mean(),
+                     "entropy": route_entropy(g.route.tolist(), ok), "routes": g[ok].route.nunique()})
     return pd.DataFrame(rows)
 
 
 def avoiding_section(episodes: pd.DataFrame, steps: pd.DataFrame | None, out: Path) -> str:
+    from tasks.avoiding import D3IL_EVAL_MAX_STEPS
+
     stats = per_seed(episodes)
-    order = [m for m in PAPER_AVOIDING if m in set(stats.method)] + sorted(
-        set(stats.method) - set(PAPER_AVOIDING))
     lines = ["## D3IL Avoiding results", "",
              "Success and route entropy (successful rollouts only, normalised by ln 24), mean ± s.d. over "
-             "training seeds; each seed's value is over all its episodes. Paper values beside ours.", "",
-             "| Method | Seeds x episodes | Success | Entropy | Routes seen | Collision | Paper success "
-             "| Paper entropy |", "|---|---|---|---|---|---|---|---|"]
-    for method in order:
-        g = stats[stats.method == method]
-        paper = PAPER_AVOIDING.get(method)
-        ps = f"{paper[0]:.3f}" if paper else "—"
-        pe = f"{paper[1]:.3f}" if paper and paper[1] is not None else "—"
-        lines.append(f"| {LABELS.get(method, method)} | {len(g)} x {int(g.episodes.median())} | "
-                     f"{_fmt(g.success.to_numpy())} | {_fmt(g.entropy.to_numpy())} | "
-                     f"{int(g.routes.max())} | {_fmt(g.collision.to_numpy())} | {ps} | {pe} |")
-    for ref in ("bet", "ibc"):
-        if ref not in set(stats.method):
+             "training seeds; each seed's value is over all its episodes. Paper values beside ours. "
+             f"'Success ≤ {D3IL_EVAL_MAX_STEPS}' counts only episodes that also end within D3IL's own evaluation "
+             f"horizon (its loop fails episodes longer than {D3IL_EVAL_MAX_STEPS} steps). One table per backend, "
+             "obstacle geometry and preset; `cpu` differs from `paper` (the appendix) by 3 instead of 6 residual "
+             "layers in encoder and field, 1 instead of 6 in the source head, learned scales (floor "
+             "sigma_min = 0.5) instead of sigma_iso = 1.0, the one-handle loss estimator, batch 512 and 1000 "
+             "epochs.", ""]
+    for (backend, radius, preset), block in stats.groupby(GROUP, sort=False):
+        order = [m for m in PAPER_AVOIDING if m in set(block.method)] + sorted(
+            set(block.method) - set(PAPER_AVOIDING))
+        lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, level-3 radius {radius:g}, preset "
+                  f"`{preset}`", "",
+                  f"| Method | Seeds x episodes | Success | Success ≤ {D3IL_EVAL_MAX_STEPS} | Entropy | Routes seen "
+                  "| Collision | Paper success | Paper entropy |", "|---|---|---|---|---|---|---|---|---|"]
+        for method in order:
+            g = block[block.method == method]
+            paper = PAPER_AVOIDING.get(method)
+            ps = f"{paper[0]:.3f}" if paper else "—"
+            pe = f"{paper[1]:.3f}" if paper and paper[1] is not None else "—"
+            lines.append(f"| {LABELS.get(method, method)} | {len(g)} x {int(g.episodes.median())} | "
+                         f"{_fmt(g.success.to_numpy())} | {_fmt(g.success_149.to_numpy())} | "
+                         f"{_fmt(g.entropy.to_numpy())} | {int(g.routes.max())} | {_fmt(g.collision.to_numpy())} "
+                         f"| {ps} | {pe} |")
+        for ref in ("bet", "ibc"):
             s, e = PAPER_AVOIDING[ref]
-            lines.append(f"| {LABELS[ref]} (published, not run here) | — | — | — | — | — | {s:.3f} | {e:.3f} |")
+            lines.append(f"| {LABELS[ref]} (published, not run here) | — | — | — | — | — | — | {s:.3f} | {e:.3f} |")
+        lines.append("")
     if steps is not None and len(steps):
         figure = out / "avoiding_rollouts.png"
-        rollout_figure(episodes, steps, figure)
-        lines += ["", f"![avoiding rollouts]({figure.name})"]
+        first = steps.groupby(GROUP, sort=False).ngroup() == 0  # the first backend/preset's rollouts
+        rollout_figure(episodes, steps[first], figure)
+        lines += [f"![avoiding rollouts]({figure.name})"]
     return "\n".join(lines)
 
 
@@ -73,7 +91,7 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from tasks.avoiding import OBSTACLES, START, SUCCESS_Y
+    from tasks.avoiding import SUCCESS_Y, obstacle_table
 
     methods = [m for m in PAPER_AVOIDING if m in set(steps.method)] + sorted(
         set(steps.method) - set(PAPER_AVOIDING))
@@ -81,6 +99,8 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
     routes = sorted(set(episodes.route))
     cmap = plt.get_cmap("tab20", max(len(routes), 1))
     colour = {r: cmap(i) for i, r in enumerate(routes)}
+    backend, radius, preset = steps.iloc[0][GROUP]
+    episodes = episodes[(episodes.backend == backend) & (episodes.l3_radius == radius) & (episodes.preset == preset)]
     for ax, method in zip(axes[0], methods, strict=False):
         seed = steps[steps.method == method].seed.min()
         ep = episodes[(episodes.method == method) & (episodes.seed == seed)].set_index("episode")
@@ -89,11 +109,12 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
             row = ep.loc[e]
             ax.plot(p.y, p.x, lw=0.6, alpha=0.7, color=colour[row.route] if row.success else "0.6",
                     ls="-" if row.success else ":")
-        for x, y, r in OBSTACLES:
+        for _name, x, y, r, _h in obstacle_table(radius):
             ax.add_patch(Circle((y, x), r, color="k"))
         ax.axvline(SUCCESS_Y, color="g", lw=0.8)
-        ax.plot(START[1], START[0], "k^")
-        ax.set_title(f"{LABELS.get(method, method)} (seed {seed})", fontsize=9)
+        start = st.sort_values("step").iloc[0]
+        ax.plot(start.y, start.x, "k^")
+        ax.set_title(f"{LABELS.get(method, method)} (seed {seed}, {backend})", fontsize=9)
         ax.set_xlabel("y (m)")
         ax.set_ylabel("x (m)")
         ax.set_xlim(-0.32, 0.42)
@@ -133,7 +154,7 @@ def intervention_section(pairs: pd.DataFrame) -> str:
     df["route_changed"] = (df.route_a != df.route_b).astype(float)
     df["both_success"] = (df.success_a & df.success_b).astype(float)
     df["both_success_route_change"] = df.both_success * df.route_changed
-    df["cluster"] = df.seed.astype(str) + "/" + df.state_id.astype(str)
+    df["cluster"] = df.backend + "/" + df.preset + "/" + df.seed.astype(str) + "/" + df.state_id.astype(str)
     order = ["noise_resample", "change_z", "change_handle", "same_noise", "same_handle"]
     lines = ["## Same-prefix source intervention (D3IL Avoiding)", "",
              "Pairs of branches from one replayed prefix that differ only inside the intervention window. "
@@ -148,6 +169,17 @@ def intervention_section(pairs: pd.DataFrame) -> str:
         return (methods.index(method) if method in methods else 99, method,
                 order.index(kind) if kind in order else 9)
 
+    blocks = list(df.groupby(GROUP, sort=False))
+    for (backend, radius, preset), block in blocks:
+        if len(blocks) > 1 or backend != "d3il":
+            lines += [f"| **{BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset "
+                      f"`{preset}`** | | | | | | | | | |"]
+        lines += _intervention_rows(block, rank)
+    return "\n".join(lines)
+
+
+def _intervention_rows(df: pd.DataFrame, rank) -> list[str]:
+    lines = []
     for (method, kind), g in sorted(df.groupby(["method", "intervention"]), key=rank):
         paper = PAPER_INTERVENTION.get((method, kind))
         cells = []
@@ -159,4 +191,4 @@ def intervention_section(pairs: pd.DataFrame) -> str:
         decision = g.drop_duplicates("cluster").decision_step.median()
         lines.append(f"| {LABELS.get(method, method)} | {kind} | {g.seed.nunique()} | {g.cluster.nunique()} | "
                      f"{decision:g} | {len(g)} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return lines

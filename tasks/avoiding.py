@@ -1,34 +1,25 @@
-"""The D3IL "Avoiding" task in MuJoCo: a rod pushed through three rows of cylinders.
+"""The D3IL "Avoiding" task, written once over interchangeable simulator backends.
 
-Geometry follows D3IL (metres, x is depth away from the robot, the robot travels toward +y):
-six static cylinders in rows of 1, 2 and 3; the end effector is a vertical rod of radius
-0.01 on two slide joints. The Panda's Cartesian tracking is modelled as a unit point mass
-driven by MuJoCo `position` actuators (force = KP (commanded - q) - KD qdot), so the
-controller lives inside the physics; 35 physics steps of 1 ms make one 35 ms control step.
+A rod end effector is pushed from the start through three rows of cylinders (1, 2 and 3
+obstacles) to the finish line y > 0.35. As in dm_control, the physics (a backend) and the
+task are split: a backend supplies reset, step, observation and snapshot (its state rows);
+this module owns what is judged on the TCP positions the backend reports: success,
+collision, the step limit, the route labels and the route entropy, for every backend.
 
-PD gains. Fitted on the 96 recorded demonstrations by replaying `des_c_pos[t + 1]` (the
-command in force between rows t and t + 1, as in this environment) from `c_pos[0]` at rest,
-and comparing the simulated position with the recorded `c_pos` on every row. Over the grid
-kp = 150..170 (step 2) x kd = 6..10 (step 0.5) the RMS error is smallest at kp = 150,
-kd = 8: RMS 21.97 mm, median 11.96 mm (kp = 160, kd = 8 gives 22.04 / 11.61 mm). The
-residual is dominated by what a PD law cannot express: the Panda's start-up transient and
-rows where the arm stalls at its workspace edge while the command runs on.
+Backends (`make_physics`): `d3il` (tasks/avoiding_d3il.py), D3IL's own Panda scene with its
+IK controller, reproducing D3IL's environment; `pointmass` (tasks/avoiding_pointmass.py), a
+point-mass surrogate that needs no data files. Each backend's `step` reports three things
+besides its new state: the *check* TCP and rod-obstacle contact that decide success and
+collision this step, the TCP *after* the step (route labels) and the observed TCP the
+policy sees. In D3IL the check and the observation describe the state before the step's
+physics (one step stale, spec section 6.2); the point mass judges after the step.
 
-Episodes start at rest at START, succeed when the actual y exceeds SUCCESS_Y and end on a
-MuJoCo contact between the rod and any obstacle (a `contact` sensor read at every substep;
-collision wins over success in the same control step) or after MAX_STEPS control steps.
-
-Routes. Each row of obstacles is a level; the actual position after every control step
-latches a digit the first time it enters a level's band: L1 (|y + 0.10| <= 0.03) gives 0/1
-for x left/right of 0.5, L2 (|y - 0.08| <= 0.03) gives 0/1/2 split at 0.425 and 0.575, L3
-(first y >= 0.26) gives 0..3 split at 0.35, 0.5 and 0.65; 2 x 3 x 4 = 24 routes. A position
-exactly on a split counts to the right-hand side.
-
-Physics state. A row of a physics state array is MuJoCo's mjSTATE_FULLPHYSICS vector
-followed by qacc_warmstart, so a restored run continues bit for bit. `mujoco.rollout` does
-not return the warm start, so the model carries a `framelinacc` sensor at the rod's origin:
-with gravity off (the motion is horizontal, gravity does no work) and translation-only
-joints it equals qacc, which mj_step copies into qacc_warmstart, exactly.
+Geometry and labels follow D3IL (spec sections 3 and 6.3; metres, x away from the robot,
+y toward the finish). Routes: each row of obstacles is a level; the TCP after every step
+latches a digit the first time it enters a level's band (L1, L2: |y - y_L| <= 0.03; L3:
+y >= y_L3), 2 x 3 x 4 = 24 routes. D3IL's own boundary cases are kept: a position exactly on
+an L1/L2 split or on the L3 split x = 0.35 latches the level without a digit, and L3's last
+test reads x > 0.35 (D3IL's typo for 0.65), so x = 0.5 and x = 0.65 count as digit 3.
 """
 
 from __future__ import annotations
@@ -37,117 +28,85 @@ import math
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from pathlib import Path
 
-import mujoco
 import numpy as np
-from mujoco import rollout as mj_rollout
 
-# (x, y, radius) of the six static cylinders, row by row.
-OBSTACLES = np.array(
-    [
-        [0.500, -0.10, 0.030],
-        [0.425, 0.08, 0.025],
-        [0.575, 0.08, 0.025],
-        [0.350, 0.26, 0.025],
-        [0.500, 0.26, 0.025],
-        [0.650, 0.26, 0.025],
-    ]
-)
-ROD_RADIUS = 0.01
-START = np.array([0.52493, -0.27974])
-SUCCESS_Y = 0.35
+# Task geometry, from D3IL's base constants (float64 expressions as D3IL computes them).
+MID, OFF, Y0, DY = 0.5, 0.075, -0.1, 0.18
+L1_Y, L2_Y, L3_Y = Y0, Y0 + DY, Y0 + 2 * DY
+SUCCESS_Y = Y0 + 2.5 * DY
+X_L1 = MID
+X_L2A, X_L2B = MID - OFF, MID + OFF
+X_L3A, X_L3B, X_L3C = MID - 2 * OFF, MID, MID + 2 * OFF
+BAND_HALF_WIDTH = 0.03
 MAX_STEPS = 250
-CONTROL_SUBSTEPS = 35
-TIMESTEP = 0.001
-KP = 150.0
-KD = 8.0
 N_ROUTES = 24
-
-# Route levels: band test on y, then the x splits that number the gaps of that row.
-L1_Y, L2_Y, L3_Y, BAND_HALF_WIDTH = -0.10, 0.08, 0.26, 0.03
-L1_SPLITS = np.array([0.5])
-L2_SPLITS = np.array([0.425, 0.575])
-L3_SPLITS = np.array([0.35, 0.5, 0.65])
-UNREACHED = -1
+D3IL_EVAL_MAX_STEPS = 149  # D3IL's evaluation loop fails episodes longer than this (spec 6.4)
+UNREACHED = -1  # level not reached
+UNLABELLED = -2  # level reached exactly on a split: latched without a digit
 
 
-def _model_xml() -> str:
-    obstacles = "\n".join(
-        f'    <geom name="obstacle_{i}" type="cylinder" pos="{x} {y} 0" size="{r} 0.05"'
-        ' contype="0" conaffinity="1" rgba="0.8 0.2 0.2 1"/>'
-        for i, (x, y, r) in enumerate(OBSTACLES)
-    )
-    # contype/conaffinity let the rod touch obstacles and nothing else.
-    return f"""
-<mujoco model="d3il_avoiding">
-  <option timestep="{TIMESTEP}" gravity="0 0 0"/>
-  <worldbody>
-{obstacles}
-    <body name="rod">
-      <joint name="x" type="slide" axis="1 0 0"/>
-      <joint name="y" type="slide" axis="0 1 0"/>
-      <geom name="rod" type="cylinder" size="{ROD_RADIUS} 0.05" mass="1" contype="1" conaffinity="0"/>
-      <site name="rod_origin"/>
-    </body>
-  </worldbody>
-  <actuator>
-    <position name="x" joint="x" kp="{KP}" kv="{KD}"/>
-    <position name="y" joint="y" kp="{KP}" kv="{KD}"/>
-  </actuator>
-  <sensor>
-    <contact name="rod_contact" geom1="rod" data="found"/>
-    <framelinacc name="rod_acceleration" objtype="site" objname="rod_origin"/>
-  </sensor>
-</mujoco>
-"""
+def obstacle_table(l3_radius: float) -> list[tuple[str, float, float, float, float]]:
+    """(name, x, y, radius, half-height) of the six obstacles; l3_radius for the third row."""
+    return [
+        ("l1_obs", MID, Y0, 0.03, 0.07),
+        ("l2_top_obs", MID - OFF, Y0 + DY, 0.025, 0.1),
+        ("l2_bottom_obs", MID + OFF, Y0 + DY, 0.025, 0.1),
+        ("l3_top_obs", MID - 2 * OFF, Y0 + 2 * DY, float(l3_radius), 0.1),
+        ("l3_mid_obs", MID, Y0 + 2 * DY, float(l3_radius), 0.1),
+        ("l3_bottom_obs", MID + 2 * OFF, Y0 + 2 * DY, float(l3_radius), 0.1),
+    ]
 
 
-MODEL_XML = _model_xml()
-
-
-def _digit(x: float, splits: np.ndarray) -> int:
-    return int(np.searchsorted(splits, x, side="right"))
-
-
-def label_route(xy: np.ndarray) -> str:
-    """The route of a path of actual positions (T, 2), one row per control step.
-
-    Three characters, one per level, '-' for a level never reached (e.g. "01-").
-    """
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    digits = [UNREACHED] * 3
-    for x, y in xy:
-        if digits[0] == UNREACHED and abs(y - L1_Y) <= BAND_HALF_WIDTH:
-            digits[0] = _digit(x, L1_SPLITS)
-        if digits[1] == UNREACHED and abs(y - L2_Y) <= BAND_HALF_WIDTH:
-            digits[1] = _digit(x, L2_SPLITS)
-        if digits[2] == UNREACHED and y >= L3_Y:
-            digits[2] = _digit(x, L3_SPLITS)
-    return route_string(digits)
-
-
-def route_string(digits) -> str:
-    """Latched level digits as the 3-character route, `-` for a level not reached."""
-    return "".join("-" if d == UNREACHED else str(int(d)) for d in digits)
+def _level_digits(level: int, x: np.ndarray) -> np.ndarray:
+    """The digit each x latches at a level (D3IL's tests, E21-E23), UNLABELLED where none."""
+    out = np.full(x.shape, UNLABELLED, dtype=np.int64)
+    if level == 0:
+        out[x < X_L1] = 0
+        out[x > X_L1] = 1
+    elif level == 1:
+        out[x < X_L2A] = 0
+        out[(X_L2A < x) & (x < X_L2B)] = 1
+        out[x > X_L2B] = 2
+    else:
+        middle = (X_L3A < x) & (x < X_L3B)
+        right = ~middle & (X_L3B < x) & (x < X_L3C)
+        out[x < X_L3A] = 0
+        out[middle] = 1
+        out[right] = 2
+        out[~middle & ~right & (x > X_L3A)] = 3
+    return out
 
 
 def latch_route_digits(digits: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """Batched label_route step: digits (n, 3) with UNREACHED, positions xy (n, 2) -> new digits."""
+    """One labelling step: digits (n, 3) (UNREACHED where open), TCP positions xy (n, 2) -> new digits."""
     x, y = xy[:, 0], xy[:, 1]
     new = digits.copy()
-    levels = [
-        (np.abs(y - L1_Y) <= BAND_HALF_WIDTH, L1_SPLITS),
-        (np.abs(y - L2_Y) <= BAND_HALF_WIDTH, L2_SPLITS),
-        (y >= L3_Y, L3_SPLITS),
-    ]
-    for level, (inside, splits) in enumerate(levels):
-        fire = inside & (new[:, level] == UNREACHED)
-        new[fire, level] = np.searchsorted(splits, x[fire], side="right")
+    inside = [(y - BAND_HALF_WIDTH <= L1_Y) & (L1_Y <= y + BAND_HALF_WIDTH),
+              (y - BAND_HALF_WIDTH <= L2_Y) & (L2_Y <= y + BAND_HALF_WIDTH),
+              y >= L3_Y]
+    for level in range(3):
+        fire = inside[level] & (new[:, level] == UNREACHED)
+        new[fire, level] = _level_digits(level, x[fire])
     return new
 
 
+def label_route(xy: np.ndarray) -> str:
+    """The route of a path of TCP positions (T, 2), one row per env step ("01-": L3 not reached)."""
+    digits = np.full((1, 3), UNREACHED, dtype=np.int64)
+    for row in np.asarray(xy, dtype=np.float64).reshape(-1, 2):
+        digits = latch_route_digits(digits, row[None])
+    return route_string(digits[0])
+
+
+def route_string(digits) -> str:
+    """Latched level digits as the 3-character route, `-` for a level without a digit."""
+    return "".join("-" if d < 0 else str(int(d)) for d in digits)
+
+
 def route_entropy(routes: Sequence[str], success: Sequence[bool]) -> float:
-    """Shannon entropy of the route frequencies of successful rollouts, divided by ln 24."""
+    """E24: Shannon entropy of the route frequencies of successful rollouts, divided by ln 24."""
     kept = [r for r, s in zip(routes, success, strict=True) if s]
     if not kept:
         return 0.0
@@ -155,77 +114,65 @@ def route_entropy(routes: Sequence[str], success: Sequence[bool]) -> float:
     return float(-(p * np.log(p)).sum() / math.log(N_ROUTES))
 
 
-class AvoidingPhysics:
-    """The MuJoCo model and a thread pool stepping batches of full physics states.
+@dataclass(frozen=True)
+class BackendStep:
+    """What a backend's step reports for n episodes."""
 
-    A state row is [mjSTATE_FULLPHYSICS | qacc_warmstart]; each row is stepped on its own
-    from its own values, so results do not depend on batch composition or thread count.
+    states: np.ndarray  # (n, state_size) the new state rows
+    check_xy: np.ndarray  # (n, 2) TCP that success is judged on at this step
+    contact: np.ndarray  # (n,) rod-obstacle contact that collision is judged on at this step
+    after_xy: np.ndarray  # (n, 2) TCP after the step (route labels)
+    obs_xy: np.ndarray  # (n, 2) the TCP the policy observes after this step
+
+
+def evaluation_backend(trained: str, trained_l3_radius: float, backend: str | None = None,
+                       l3_radius: float | None = None, allow_backend_change: bool = False) -> tuple[str, float]:
+    """(backend, l3 radius) an evaluation runs on: the checkpoint's unless asked otherwise.
+
+    A checkpoint from before backends existed says "auto"; all of those were point-mass runs.
+    Deploying on another backend than the training one is refused without allow_backend_change.
     """
+    from slfm_cli.config import BACKENDS, L3_RADII, ConfigError
 
-    def __init__(self, nthread: int = 2):
-        self.model = mujoco.MjModel.from_xml_string(MODEL_XML)
-        self.nthread = int(nthread)
-        self._datas = [mujoco.MjData(self.model) for _ in range(max(1, self.nthread))]
-        self._pool = mj_rollout.Rollout(nthread=self.nthread if self.nthread > 1 else 0)
-        self.n_mj_state = mujoco.mj_stateSize(self.model, mujoco.mjtState.mjSTATE_FULLPHYSICS)
-        self.state_size = self.n_mj_state + self.model.nv
-        self._contact = self._sensor_slice("rod_contact")
-        self._acceleration = self._sensor_slice("rod_acceleration")
+    trained = "pointmass" if trained == "auto" else trained
+    chosen = backend or trained
+    if chosen not in BACKENDS:
+        raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)}, got '{chosen}'")
+    if chosen != trained and not allow_backend_change:
+        raise ConfigError(f"checkpoint was trained on the {trained} backend; evaluating it on {chosen} needs "
+                          "--allow-backend-change")
+    radius = trained_l3_radius if l3_radius is None else float(l3_radius)
+    if radius not in L3_RADII:
+        raise ConfigError(f"--l3-radius must be one of {L3_RADII}, got {radius}")
+    return chosen, radius
 
-    def _sensor_slice(self, name: str) -> slice:
-        sensor = self.model.sensor(name)
-        start = int(sensor.adr[0])
-        return slice(start, start + int(sensor.dim[0]))
 
-    def close(self) -> None:
-        self._pool.close()
+def make_physics(backend: str, l3_radius: float = 0.025, data_root: Path | None = None, nthread: int = 2):
+    """The named backend; `d3il` reads D3IL's model files from the data root."""
+    if backend == "d3il":
+        from tasks.avoiding_d3il import D3ILPhysics
+        from tasks.avoiding_data import d3il_models_dir
 
-    def initial_states(self, n: int, xy=START) -> np.ndarray:
-        """n states at rest at xy (2,) or (n, 2), time zero, zero warm start."""
-        states = np.zeros((n, self.state_size))
-        states[:, 1:3] = np.broadcast_to(np.asarray(xy, dtype=np.float64), (n, 2))
-        return states
+        return D3ILPhysics(d3il_models_dir(data_root), l3_radius=l3_radius, nthread=nthread)
+    if backend == "pointmass":
+        from tasks.avoiding_pointmass import PointMassPhysics
 
-    def positions(self, states: np.ndarray) -> np.ndarray:
-        return states[:, 1:3]
-
-    def velocities(self, states: np.ndarray) -> np.ndarray:
-        return states[:, 3:5]
-
-    def step(self, states: np.ndarray, commanded: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Advance (n, state_size) states by CONTROL_SUBSTEPS with controls commanded (n, 2).
-
-        Returns the new states and, per row, whether the rod touched an obstacle at any substep.
-        """
-        n = states.shape[0]
-        if n == 0:
-            return states.copy(), np.zeros(0, dtype=bool)
-        mj_states, sensordata = self._pool.rollout(
-            self.model,
-            self._datas,
-            np.ascontiguousarray(states[:, : self.n_mj_state]),
-            np.ascontiguousarray(commanded, dtype=np.float64).reshape(n, 1, 2),
-            nstep=CONTROL_SUBSTEPS,
-            initial_warmstart=np.ascontiguousarray(states[:, self.n_mj_state :]),
-        )
-        new_states = np.empty_like(states)
-        new_states[:, : self.n_mj_state] = mj_states[:, -1]
-        new_states[:, self.n_mj_state :] = sensordata[:, -1, self._acceleration][:, :2]
-        contact = (sensordata[:, :, self._contact][..., 0] > 0).any(axis=1)
-        return new_states, contact
+        return PointMassPhysics(l3_radius=l3_radius, nthread=nthread)
+    raise ValueError(f"unknown Avoiding backend '{backend}' (d3il | pointmass)")
 
 
 @dataclass
 class AvoidingState:
     """Everything needed to continue a batch of episodes bit for bit; axis 0 is the batch."""
 
-    physics: np.ndarray  # (n, state_size) float64
+    physics: np.ndarray  # (n, state_size) float64, the backend's rows
     commanded: np.ndarray  # (n, 2) float64
+    observed: np.ndarray  # (n, 2) the TCP the policy observed last
     steps: np.ndarray  # (n,) int64
     done: np.ndarray  # (n,) bool
     success: np.ndarray  # (n,) bool
     collision: np.ndarray  # (n,) bool
-    route_digits: np.ndarray  # (n, 3) int64, UNREACHED where not latched
+    route_digits: np.ndarray  # (n, 3) int64, UNREACHED where not latched, UNLABELLED on a split
 
     def __len__(self) -> int:
         return self.physics.shape[0]
@@ -262,16 +209,22 @@ class StepResult:
 
 
 class AvoidingEnv:
-    """A batch of Avoiding episodes advanced together; finished episodes stay frozen."""
+    """A batch of Avoiding episodes advanced together on one backend; finished episodes stay frozen."""
 
-    def __init__(self, n_envs: int, physics: AvoidingPhysics | None = None):
-        self.physics = physics if physics is not None else AvoidingPhysics()
+    def __init__(self, n_envs: int, physics=None):
+        if physics is None:
+            from tasks.avoiding_pointmass import PointMassPhysics
+
+            physics = PointMassPhysics()
+        self.physics = physics
         self._state = self._initial_state(int(n_envs))
 
     def _initial_state(self, n: int) -> AvoidingState:
+        rows = self.physics.initial_states(n)
         return AvoidingState(
-            physics=self.physics.initial_states(n),
-            commanded=np.tile(START, (n, 1)),
+            physics=rows,
+            commanded=np.tile(self.physics.start_xy, (n, 1)),
+            observed=self.physics.observed_xy(rows),
             steps=np.zeros(n, dtype=np.int64),
             done=np.zeros(n, dtype=bool),
             success=np.zeros(n, dtype=bool),
@@ -288,10 +241,11 @@ class AvoidingEnv:
         return self.observation()
 
     def observation(self) -> np.ndarray:
-        return np.concatenate([self._state.commanded, self.positions()], axis=1)
+        """(n, 4) [des_x, des_y, c_x, c_y]: the commanded position and the observed TCP."""
+        return np.concatenate([self._state.commanded, self._state.observed], axis=1)
 
     def positions(self) -> np.ndarray:
-        return self.physics.positions(self._state.physics).copy()
+        return self._state.observed.copy()
 
     def commanded(self) -> np.ndarray:
         return self._state.commanded.copy()
@@ -329,19 +283,32 @@ class AvoidingEnv:
         actions = np.asarray(actions, dtype=np.float64)
         if actions.shape != (self.n_envs, 2):
             raise ValueError(f"actions must have shape ({self.n_envs}, 2), got {actions.shape}")
+        return self.step_to(self._state.commanded + actions, active)
+
+    def step_to(self, setpoints: np.ndarray, active: np.ndarray | None = None) -> StepResult:
+        """One env step toward absolute commanded positions (n, 2) (a replay's setpoints).
+
+        Success (check TCP past the finish line) wins over a collision judged at the same
+        step; both are judged only while the episode runs, as in D3IL.
+        """
+        setpoints = np.asarray(setpoints, dtype=np.float64)
+        if setpoints.shape != (self.n_envs, 2):
+            raise ValueError(f"setpoints must have shape ({self.n_envs}, 2), got {setpoints.shape}")
         s = self._state
         moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
         live = np.flatnonzero(moving)
-        commanded = s.commanded[live] + actions[live]
-        new_physics, contact = self.physics.step(s.physics[live], commanded)
-        s.physics[live] = new_physics
+        commanded = setpoints[live]
+        out = self.physics.step(s.physics[live], commanded)
+        s.physics[live] = out.states
         s.commanded[live] = commanded
+        s.observed[live] = out.obs_xy
         s.steps[live] += 1
-        s.route_digits[live] = latch_route_digits(s.route_digits[live], self.physics.positions(new_physics))
-        s.collision[live] = contact
-        s.success[live] = ~contact & (self.physics.positions(new_physics)[:, 1] > SUCCESS_Y)
+        s.route_digits[live] = latch_route_digits(s.route_digits[live], out.after_xy)
+        reached = out.check_xy[:, 1] > SUCCESS_Y
+        s.success[live] = reached
+        s.collision[live] = out.contact & ~reached
         newly_done = np.zeros(self.n_envs, dtype=bool)
-        newly_done[live] = s.collision[live] | s.success[live] | (s.steps[live] >= MAX_STEPS)
+        newly_done[live] = reached | out.contact | (s.steps[live] >= MAX_STEPS)
         s.done |= newly_done
         return StepResult(
             obs=self.observation(),

@@ -19,17 +19,8 @@ import numpy as np
 
 from slfm_cli.data import DataError
 from slfm_cli.safe_pickle import load_numpy_pickle
-from tasks.avoiding import (
-    L1_Y,
-    L2_Y,
-    L3_Y,
-    MAX_STEPS,
-    N_ROUTES,
-    START,
-    SUCCESS_Y,
-    AvoidingEnv,
-    AvoidingPhysics,
-)
+from tasks.avoiding import L1_Y, L2_Y, L3_Y, MAX_STEPS, N_ROUTES, SUCCESS_Y, AvoidingEnv
+from tasks.avoiding_pointmass import START, PointMassPhysics
 
 REQUIRED_KEYS = ("c_pos", "des_c_pos")
 FILE_GLOB = "env_*.pkl"
@@ -105,7 +96,7 @@ def load_avoiding_demos(data_dir, resimulate: bool = False) -> list[Demo]:
     """All env_*.pkl demonstrations in data_dir, sorted by file name.
 
     resimulate replaces the actual-position channel by replaying the commanded positions
-    through AvoidingPhysics; each Demo's replay_collided then says whether its replay
+    through PointMassPhysics; each Demo's replay_collided then says whether its replay
     touched an obstacle (the replay runs on through contacts to cover the whole demo).
     """
     data_dir = Path(data_dir)
@@ -118,9 +109,9 @@ def load_avoiding_demos(data_dir, resimulate: bool = False) -> list[Demo]:
     return resimulate_demos(demos) if resimulate else demos
 
 
-def resimulate_demos(demos: Sequence[Demo], physics: AvoidingPhysics | None = None) -> list[Demo]:
+def resimulate_demos(demos: Sequence[Demo], physics: PointMassPhysics | None = None) -> list[Demo]:
     """Replay every demo's commanded positions from rest at its first actual position, batched."""
-    physics = physics if physics is not None else AvoidingPhysics()
+    physics = physics if physics is not None else PointMassPhysics()
     rows = np.array([len(d.commanded) for d in demos])
     longest = int(rows.max())
     # Finished demos keep receiving their last command; their extra rows are cut off below.
@@ -132,7 +123,8 @@ def resimulate_demos(demos: Sequence[Demo], physics: AvoidingPhysics | None = No
     positions[:, 0] = physics.positions(states)
     collided = np.zeros(len(demos), dtype=bool)
     for t in range(1, longest):
-        states, contact = physics.step(states, commanded[:, t])
+        out = physics.step(states, commanded[:, t])
+        states, contact = out.states, out.contact
         positions[:, t] = physics.positions(states)
         collided |= contact & (t < rows)
     return [
@@ -206,7 +198,7 @@ def scripted_demos(n: int, seed: int, max_rounds: int = 20) -> list[Demo]:
     """
     routes = np.arange(n) % N_ROUTES
     accepted: dict[int, Demo] = {}
-    physics = AvoidingPhysics()
+    physics = PointMassPhysics()
     try:
         for attempt in range(max_rounds):
             _run_scripted_round(routes, accepted, physics, seed, attempt)
@@ -218,7 +210,7 @@ def scripted_demos(n: int, seed: int, max_rounds: int = 20) -> list[Demo]:
 
 
 def _run_scripted_round(
-    routes: np.ndarray, accepted: dict[int, Demo], physics: AvoidingPhysics, seed: int, attempt: int
+    routes: np.ndarray, accepted: dict[int, Demo], physics: PointMassPhysics, seed: int, attempt: int
 ) -> None:
     """Run one batch of candidates for the demos not yet accepted; adds the good ones to accepted."""
     pending = [i for i in range(len(routes)) if i not in accepted]

@@ -5,22 +5,41 @@ import numpy as np
 import pytest
 
 from tasks.avoiding import (
-    CONTROL_SUBSTEPS,
+    L1_Y,
+    L2_Y,
+    L3_Y,
     MAX_STEPS,
     N_ROUTES,
-    START,
     SUCCESS_Y,
+    X_L1,
+    X_L2A,
+    X_L3A,
+    X_L3B,
+    X_L3C,
     AvoidingEnv,
-    AvoidingPhysics,
     AvoidingState,
     label_route,
+    make_physics,
     route_entropy,
 )
+from tasks.avoiding_data import d3il_models_dir
+from tasks.avoiding_pointmass import CONTROL_SUBSTEPS, START, PointMassPhysics
+
+HAVE_MODELS = d3il_models_dir().is_dir()
+BACKENDS = ["pointmass", pytest.param("d3il", marks=pytest.mark.skipif(
+    not HAVE_MODELS, reason="D3IL model files not found under the data root (../shared/data/d3il/models)"))]
 
 
 @pytest.fixture(scope="module")
 def physics():
-    physics = AvoidingPhysics(nthread=2)
+    physics = PointMassPhysics(nthread=2)
+    yield physics
+    physics.close()
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def any_physics(request):
+    physics = make_physics(request.param, nthread=2)
     yield physics
     physics.close()
 
@@ -64,6 +83,18 @@ def test_label_route_hand_made_paths():
     assert label_route(np.array([[0.45, -0.20], [0.45, -0.05], [0.45, 0.08]])) == "-1-"
 
 
+def test_label_route_keeps_d3ils_boundary_cases():
+    """Exactly on a split: L1/L2 latch without a digit; L3 x = 0.35 none, x = 0.5 and 0.65 count as 3."""
+    assert label_route(np.array([[X_L1, L1_Y]])) == "---"
+    assert label_route(np.array([[X_L1, L1_Y], [0.45, L1_Y]])) == "---"  # latched once, even without a digit
+    assert label_route(np.array([[X_L2A, L2_Y]])) == "---"
+    for x, digit in ((X_L3A, "-"), (X_L3B, "3"), (X_L3C, "3"), (0.34, "0"), (0.40, "1"), (0.60, "2"), (0.7, "3")):
+        assert label_route(np.array([[x, L3_Y]]))[2] == digit, x
+    # the bands are closed intervals of half-width 0.03
+    assert label_route(np.array([[0.45, L1_Y - 0.0299]])) == "0--"
+    assert label_route(np.array([[0.45, L1_Y - 0.0301]])) == "---"
+
+
 def test_route_entropy_oracles():
     all_routes = [f"{a}{b}{c}" for a in range(2) for b in range(3) for c in range(4)]
     assert len(all_routes) == N_ROUTES
@@ -76,27 +107,29 @@ def test_route_entropy_oracles():
     assert route_entropy(routes, [True, True, False, True, True]) == pytest.approx(math.log(2) / math.log(24))
 
 
-def test_same_actions_give_bit_identical_rollouts(physics):
+def test_same_actions_give_bit_identical_rollouts_at_any_thread_count(any_physics):
     actions = np.stack([wandering_actions(s, 60) for s in range(3)], axis=1)
-    first = run(AvoidingEnv(3, physics), actions)
-    second = run(AvoidingEnv(3, AvoidingPhysics(nthread=1)), actions)
+    first = run(AvoidingEnv(3, any_physics), actions)
+    other = make_physics(any_physics.name, nthread=1)
+    second = run(AvoidingEnv(3, other), actions)
+    other.close()
     assert np.array_equal(first, second)
 
 
-def test_episode_alone_equals_episode_inside_batch(physics):
+def test_episode_alone_equals_episode_inside_batch(any_physics):
     n_steps = 90
     batch_actions = np.stack([wandering_actions(s, n_steps) for s in range(7)], axis=1)
-    batch = AvoidingEnv(7, physics)
+    batch = AvoidingEnv(7, any_physics)
     batch_obs = run(batch, batch_actions)
-    alone = AvoidingEnv(1, AvoidingPhysics(nthread=1))
+    alone = AvoidingEnv(1, make_physics(any_physics.name, nthread=1))
     alone_obs = run(alone, batch_actions[:, 3:4])
     assert np.array_equal(batch_obs[:, 3], alone_obs[:, 0])
     assert batch.routes()[3] == alone.routes()[0]
 
 
-def test_snapshot_restore_continues_bit_for_bit(physics):
+def test_snapshot_restore_continues_bit_for_bit(any_physics):
     actions = np.stack([wandering_actions(s, 50) for s in range(4)], axis=1)
-    env = AvoidingEnv(4, physics)
+    env = AvoidingEnv(4, any_physics)
     run(env, actions[:20])
     snap = env.snapshot()
     first = run(env, actions[20:])
@@ -104,11 +137,12 @@ def test_snapshot_restore_continues_bit_for_bit(physics):
     env.restore(snap)
     second = run(env, actions[20:])
     assert np.array_equal(first, second)
-    for name in ("physics", "commanded", "steps", "done", "success", "collision", "route_digits"):
+    for name in ("physics", "commanded", "observed", "steps", "done", "success", "collision", "route_digits"):
         assert np.array_equal(getattr(first_state, name), getattr(env.snapshot(), name))
 
 
-def test_snapshot_sub_batches_and_batch_size_follow_state(physics):
+def test_snapshot_sub_batches_and_batch_size_follow_state(any_physics):
+    physics = any_physics
     env = AvoidingEnv(3, physics)
     run(env, np.stack([wandering_actions(s, 10) for s in range(3)], axis=1))
     snap = env.snapshot()
@@ -123,6 +157,14 @@ def test_snapshot_sub_batches_and_batch_size_follow_state(physics):
     assert np.array_equal(obs[:, 5], obs[:, 6])
     picked.physics[0, 1] = 99.0
     assert snap.physics[2, 1] != 99.0
+
+
+def test_truncation_at_max_steps(any_physics):
+    env = AvoidingEnv(1, any_physics)
+    for _ in range(MAX_STEPS):
+        result = env.step(np.zeros((1, 2)))
+    assert result.done[0] and result.truncated[0] and not result.success[0]
+    assert result.steps[0] == MAX_STEPS
 
 
 def test_collision_flags_and_freezes_only_that_env(physics):
@@ -159,14 +201,6 @@ def test_success_when_actual_y_passes_threshold(physics):
     assert env.routes() == ["123"]
 
 
-def test_truncation_at_max_steps(physics):
-    env = AvoidingEnv(1, physics)
-    for _ in range(MAX_STEPS):
-        result = env.step(np.zeros((1, 2)))
-    assert result.done[0] and result.truncated[0] and not result.success[0]
-    assert result.steps[0] == MAX_STEPS
-
-
 def test_latched_routes_match_label_route_on_recorded_positions(physics):
     lanes = [0.30, 0.45, 0.55, 0.70]
     n = len(lanes) + 4
@@ -196,7 +230,8 @@ def test_warm_start_matches_plain_mujoco_stepping(physics):
     target = np.array([[0.5, -0.09]])  # pushes the rod into the first obstacle
     touched = False
     for _ in range(12):
-        states, contact = physics.step(states, target)
+        out = physics.step(states, target)
+        states, contact = out.states, out.contact
         data.ctrl[:] = target[0]
         for _ in range(CONTROL_SUBSTEPS):
             mujoco.mj_step(physics.model, data)

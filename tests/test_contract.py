@@ -9,7 +9,8 @@ from protocols.rollout import HANDLE, NOISE, Rollouts, RolloutState, StepLog
 from slfm_cli import checkpoint, rng
 from slfm_cli.config import METHODS, RunConfig, build
 from slfm_cli.train import train
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics, route_string
+from tasks.avoiding import AvoidingEnv, route_string
+from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import TASKS, get_task
 
 TINY_DATA = {"crossing": {"data": {"n_samples": 64}},
@@ -88,7 +89,7 @@ def ck(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def physics():
-    physics = AvoidingPhysics(nthread=2)
+    physics = PointMassPhysics(nthread=2)
     yield physics
     physics.close()
 
@@ -119,7 +120,7 @@ def test_same_seed_same_rollout(ck, physics):
     assert_states_equal(a, b)
     assert routes(a) == routes(b)
     # a fresh physics (other thread pool, other MjData) changes nothing either
-    other = AvoidingPhysics(nthread=1)
+    other = PointMassPhysics(nthread=1)
     try:
         assert_states_equal(a, rollout(ck, other, 0, eps))
     finally:

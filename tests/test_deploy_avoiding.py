@@ -19,6 +19,7 @@ from slfm_cli.config import build
 from slfm_cli.provenance import PACKAGES
 from slfm_cli.train import train
 from tasks.avoiding import SUCCESS_Y, label_route
+from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
 N_EPISODES = 8
@@ -52,7 +53,7 @@ def runs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def deployed(runs):
     ck = checkpoint.load(runs["slfm"])
-    return ck, deploy_avoiding(ck, 0, N_EPISODES, progress=False)
+    return ck, deploy_avoiding(ck, 0, N_EPISODES, PointMassPhysics(), progress=False)
 
 
 def invoke(*args):
@@ -62,7 +63,7 @@ def invoke(*args):
 @pytest.mark.parametrize("method", ["slfm", "fm"])
 def test_one_row_per_episode(runs, method):
     ck = checkpoint.load(runs[method])
-    episodes, steps, timing = deploy_avoiding(ck, 0, N_EPISODES, progress=False)
+    episodes, steps, timing = deploy_avoiding(ck, 0, N_EPISODES, PointMassPhysics(), progress=False)
     assert EPISODE_COLUMNS <= set(episodes.columns)
     assert len(episodes) == N_EPISODES
     assert episodes.episode.tolist() == list(range(N_EPISODES))
@@ -99,10 +100,11 @@ def _plain(episodes: pd.DataFrame) -> pd.DataFrame:
 
 def test_deploy_is_repeatable(runs, deployed):
     ck, (episodes, steps, _) = deployed
-    episodes2, steps2, _ = deploy_avoiding(checkpoint.load(runs["slfm"]), 0, N_EPISODES, progress=False)
+    episodes2, steps2, _ = deploy_avoiding(checkpoint.load(runs["slfm"]), 0, N_EPISODES, PointMassPhysics(),
+                                           progress=False)
     pd.testing.assert_frame_equal(_plain(episodes), _plain(episodes2))
     pd.testing.assert_frame_equal(steps, steps2)
-    other, _, _ = deploy_avoiding(ck, 1, N_EPISODES, progress=False, keep_trajectories=False)
+    other, _, _ = deploy_avoiding(ck, 1, N_EPISODES, PointMassPhysics(), progress=False, keep_trajectories=False)
     assert (other.eval_seed == 1).all()
     assert not _plain(other).drop(columns="eval_seed").equals(_plain(episodes).drop(columns="eval_seed"))
 

@@ -18,7 +18,8 @@ from slfm_cli import checkpoint
 from slfm_cli.cli import app
 from slfm_cli.config import ConfigError, build
 from slfm_cli.train import train
-from tasks.avoiding import AvoidingEnv, AvoidingPhysics
+from tasks.avoiding import AvoidingEnv
+from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
 TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
@@ -48,7 +49,7 @@ def cks(runs):
 
 @pytest.fixture(scope="module")
 def physics():
-    physics = AvoidingPhysics(nthread=2)
+    physics = PointMassPhysics(nthread=2)
     yield physics
     physics.close()
 
@@ -246,7 +247,8 @@ def cfg_for(**kw) -> InterveneConfig:
 def tables(cks, tmp_path_factory):
     out = {}
     for method, ck in cks.items():
-        path, timing = intervene(ck, cfg_for(), tmp_path_factory.mktemp(f"iv-{method}"), "t", progress=False)
+        path, timing = intervene(ck, cfg_for(), tmp_path_factory.mktemp(f"iv-{method}"), "t", PointMassPhysics(),
+                                 progress=False)
         assert not (path.parent / ".intervene-t").exists()  # parts removed once the table is written
         out[method] = pd.read_parquet(path)
     return out
@@ -294,14 +296,14 @@ def test_resume_after_interruption(cks, tables, tmp_path, monkeypatch):
 
     monkeypatch.setattr(iv_mod, "run_chunk", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        intervene(ck, cfg_for(), tmp_path, "t", progress=False)
+        intervene(ck, cfg_for(), tmp_path, "t", PointMassPhysics(), progress=False)
     parts = tmp_path / ".intervene-t"
     assert sorted(p.name for p in parts.glob("part-*.parquet")) == ["part-0000.parquet"]
     assert (parts / "states.parquet").exists()
 
     # other arguments into the same parts folder are refused, and leave the parts alone
     with pytest.raises(ConfigError) as err:
-        intervene(ck, cfg_for(window=3), tmp_path, "t", progress=False)
+        intervene(ck, cfg_for(window=3), tmp_path, "t", PointMassPhysics(), progress=False)
     assert "other arguments" in str(err.value) and "\n" not in str(err.value)
     assert sorted(p.name for p in parts.glob("part-*.parquet")) == ["part-0000.parquet"]
 
@@ -312,7 +314,7 @@ def test_resume_after_interruption(cks, tables, tmp_path, monkeypatch):
         return real(ck_, cfg_, states, *args, **kw)
 
     monkeypatch.setattr(iv_mod, "run_chunk", counting)
-    path, _ = intervene(ck, cfg_for(), tmp_path, "t", progress=False)
+    path, _ = intervene(ck, cfg_for(), tmp_path, "t", PointMassPhysics(), progress=False)
     assert chunks == [[2, 3], [4, 5]]  # only the missing parts are computed
     resumed = pd.read_parquet(path)
     pd.testing.assert_frame_equal(resumed, tables["slfm"])

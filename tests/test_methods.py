@@ -17,6 +17,7 @@ from slfm_cli import checkpoint, clustering
 from slfm_cli.config import METHODS, build
 from slfm_cli.policy import POLICIES, FlowPolicy, TrainDraws, build_policy
 from slfm_cli.train import train
+from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
 TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
@@ -44,13 +45,13 @@ def test_every_method_trains_deploys_and_intervenes(tmp_path, method):
     assert (samples.kind == "forced").any() == ck.policy.has_handles
 
     ck = tiny_run(tmp_path, "avoiding", method, {"data": {"source": "scripted", "n_demos": 24}})
-    episodes, steps, timing = deploy_avoiding(ck, 0, 6, progress=False)
+    episodes, steps, timing = deploy_avoiding(ck, 0, 6, PointMassPhysics(), progress=False)
     assert len(episodes) == 6 and episodes.route.str.len().eq(3).all()
     for handles in episodes.handles:
         assert ((handles >= 0) & (handles < ck.policy.n_handles)).all()
     cfg = InterveneConfig(pairs=parse_pairs("0-1", ck.cfg.model.n_handles), window=2, n_states=2,
                           entropy_threshold=0.0, candidates=4, chunk=1)
-    target, _ = intervene(ck, cfg, tmp_path / "iv", method, progress=False)
+    target, _ = intervene(ck, cfg, tmp_path / "iv", method, PointMassPhysics(), progress=False)
     table = pd.read_parquet(target)
     controls = table[table.intervention.isin(["same_handle", "same_noise"])]
     assert (controls.future_sep_m == 0.0).all() and (controls.route_a == controls.route_b).all()
