@@ -24,6 +24,7 @@ contact flag (1). A restored row therefore continues bit for bit.
 from __future__ import annotations
 
 import hashlib
+import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -161,6 +162,7 @@ class D3ILPhysics:
                                                        self.model.sensor(f"rod_{name}").adr[0] + 1)
                                              for name, *_ in obstacle_table(l3_radius)])
         self._batch = None
+        self.ik_s = self.mujoco_s = 0.0  # time in the IK and in the physics steps (benchmarks read them)
         self._reset_row = self._reset_state()
         self.start_xy = self._reset_row[self.layout.tcp][:2].copy()
         self.start_z = float(self._reset_row[self.layout.tcp][2])
@@ -215,7 +217,9 @@ class D3ILPhysics:
             return BackendStep(states.copy(), check_xy, contact, check_xy.copy(), check_xy.copy())
         target = self.setpoints(np.asarray(commanded, dtype=np.float64))
         quat = np.broadcast_to(SETPOINT_QUAT / np.linalg.norm(SETPOINT_QUAT), (n, 4))
+        t0 = time.perf_counter()
         q_des, qd_des, q_ik = joint_targets(states[:, lay.q_ik], target, quat, CONTROL_SUBSTEPS, TIMESTEP)
+        t1 = time.perf_counter()
         batch = self._ensure_batch(n)
         ids = np.arange(n)
         batch.state[:n] = states[:, : lay.n_mj]
@@ -226,6 +230,8 @@ class D3ILPhysics:
             ctrl[:n, 7:9] = gripper_control(qpos[:n, 7:9], qvel[:n, 7:9], GRIPPER_WIDTH)
             batch.step(ids)
             bias = self._bound["qfrc_bias"][:n, :7]
+        self.ik_s += t1 - t0
+        self.mujoco_s += time.perf_counter() - t1
         new = np.empty_like(states)
         new[:, : lay.n_mj] = batch.state[:n]
         new[:, lay.q_ik] = q_ik

@@ -9,8 +9,14 @@ it is in nor on the thread count (`prange` splits rows across threads). No fastm
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
+
+# numba's default OpenMP layer leaves spinning threads behind that slow torch's own OpenMP
+# pool 30x when the policy runs right after the IK (measured: 0.09 s -> 2.7 s per 480-row
+# call); the workqueue layer has no spinning workers.
+numba.config.THREADING_LAYER = "workqueue"
 
 # The URDF chain of D3IL's IK model: joint placement translation t_i, roll of the placement
 # rotation (its pitch and yaw are 0), then Rz(q_i); after joint 6 the tool frame.
