@@ -252,14 +252,14 @@ def replay(
 
         if backend == "auto":
             backend = "d3il" if d3il_models_dir(data).is_dir() else "pointmass"
-        if demos:
-            loaded = load_avoiding_demos(avoiding_data_dir(data))
-            names, sequences, source = [d.name for d in loaded], [d.commanded for d in loaded], "demos"
-        else:
-            episodes, sequences = setpoints_from_table(read_setpoints(setpoints))
-            names, source = [str(e) for e in episodes], setpoints.stem
-        physics = make_physics(backend, l3_radius, data)
+        physics = make_physics(backend, l3_radius, data)  # refuses missing or altered model files first
         try:
+            if demos:
+                loaded = load_avoiding_demos(avoiding_data_dir(data))
+                names, sequences, source = [d.name for d in loaded], [d.commanded for d in loaded], "demos"
+            else:
+                episodes, sequences = setpoints_from_table(read_setpoints(setpoints))
+                names, source = [str(e) for e in episodes], setpoints.stem
             steps_df, episodes_df = run_replay(physics, sequences)
         finally:
             physics.close()

@@ -26,7 +26,9 @@ class AvoidingTask:
 
         backend = cfg.env.backend
         if backend == "auto":
-            backend = "d3il" if d3il_models_dir(data_root).is_dir() else "pointmass"
+            # the scripted demonstrator is generated on the point mass, so it trains for it
+            found = d3il_models_dir(data_root).is_dir() and cfg.data.source != "scripted"
+            backend = "d3il" if found else "pointmass"
         if backend == "none":
             raise ConfigError("env.backend 'none' has no Avoiding simulator (choose d3il | pointmass)")
         if backend == "d3il" and cfg.data.source == "scripted":

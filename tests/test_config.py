@@ -146,3 +146,26 @@ def test_presets_only_name_real_keys():
 
     for name in PRESETS:
         build(task="avoiding", task_defaults=AvoidingTask().defaults(), preset=name)
+
+
+def test_avoiding_backend_resolution(tmp_path):
+    from tasks.avoiding_task import AvoidingTask
+
+    task = AvoidingTask()
+    cfg = build(task="avoiding", task_defaults=task.defaults())
+    assert cfg.env.backend == "auto" and cfg.data.resimulate
+    # no model files under the data root: the point mass, re-simulated history kept
+    bare = task.resolve(cfg, tmp_path)
+    assert bare.env.backend == "pointmass" and bare.data.resimulate
+    (tmp_path / "d3il" / "models").mkdir(parents=True)
+    found = task.resolve(cfg, tmp_path)
+    # D3IL's Panda: the recordings are its own positions, used as recorded
+    assert found.env.backend == "d3il" and not found.data.resimulate
+    scripted = build(task="avoiding", task_defaults=task.defaults(), overrides={"data": {"source": "scripted"}})
+    assert task.resolve(scripted, tmp_path).env.backend == "pointmass"
+    forced = build(task="avoiding", task_defaults=task.defaults(),
+                   overrides={"data": {"source": "scripted"}, "env": {"backend": "d3il"}})
+    with pytest.raises(ConfigError, match="scripted"):
+        task.resolve(forced, tmp_path)
+    with pytest.raises(ConfigError, match="env.l3_radius"):
+        build(task="avoiding", task_defaults=task.defaults(), overrides={"env": {"l3_radius": 0.04}})

@@ -33,7 +33,7 @@ runner = CliRunner()
 
 def train_tiny(task_name, method, out, overrides):
     task = get_task(task_name)
-    cfg = build(task_name, method, 0, task.defaults(), overrides=overrides)
+    cfg = task.resolve(build(task_name, method, 0, task.defaults(), overrides=overrides), None)
     train(cfg, task.dataset(cfg, None), out, progress=False)
     return out
 
@@ -107,6 +107,23 @@ def test_deploy_is_repeatable(runs, deployed):
     other, _, _ = deploy_avoiding(ck, 1, N_EPISODES, PointMassPhysics(), progress=False, keep_trajectories=False)
     assert (other.eval_seed == 1).all()
     assert not _plain(other).drop(columns="eval_seed").equals(_plain(episodes).drop(columns="eval_seed"))
+
+
+def test_deploy_refuses_another_backend_unless_asked(runs, tmp_path):
+    assert checkpoint.load(runs["slfm"]).cfg.env.backend == "pointmass"  # scripted data: the point mass
+    result = invoke("deploy", "--checkpoint", runs["slfm"], "--out", tmp_path / "o", "--episodes", 2,
+                    "--backend", "d3il", "--no-progress")
+    single_error(result, "trained on the pointmass backend", "--allow-backend-change")
+    assert not (tmp_path / "o").exists()
+    from tasks.avoiding_data import d3il_models_dir
+
+    if not d3il_models_dir().is_dir():
+        pytest.skip("D3IL model files not found: the flagged cross-backend deployment needs them")
+    result = invoke("deploy", "--checkpoint", runs["slfm"], "--out", tmp_path / "o", "--episodes", 2,
+                    "--backend", "d3il", "--allow-backend-change", "--no-trajectories", "--no-progress")
+    assert result.exit_code == 0, result.output
+    table = pd.read_parquet(tmp_path / "o" / "avoiding_episodes-slfm-s0-on-d3il.parquet")
+    assert (table.backend == "d3il").all() and (table.l3_radius == 0.025).all()
 
 
 def test_cli_deploy_and_report(runs, tmp_path):
