@@ -277,33 +277,52 @@ def replay(
 @app.command()
 def sweep(
     runs: Annotated[Path, typer.Option(help="Folder for the run folders (METHOD-sSEED).")],
-    results: Annotated[Path, typer.Option(help="Folder for the result tables.")],
+    results: Annotated[Path, typer.Option(help="Folder for the result tables (and report.md).")],
     task: Annotated[str, typer.Option(help="crossing | avoiding.")] = "avoiding",
-    methods: Annotated[str, typer.Option(help="Comma-separated methods.")] = "slfm,fm",
+    methods: Annotated[str, typer.Option(help="Comma-separated methods, or 'all'.")] = "slfm,fm",
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0,1,2",
     preset: Annotated[str | None, typer.Option(help="paper | cpu.")] = None,
+    set_: Annotated[list[str], typer.Option("--set", help="Training override for every job, repeatable.")] = [],
     episodes: Annotated[int, typer.Option(help="avoiding: rollouts per deployment.")] = 480,
+    trajectory_seeds: Annotated[str, typer.Option(
+        help="avoiding: seeds whose deployment also writes the per-step table.")] = "0",
     intervene_states: Annotated[int, typer.Option(help="avoiding: also run the protocol (0 = no).")] = 0,
-    address: Annotated[str | None, typer.Option(help="Ray cluster address (default: a local one).")] = None,
+    intervene_methods: Annotated[str, typer.Option(
+        help="avoiding: methods the protocol runs for ('all' = every swept method).")] = "all",
+    workers: Annotated[int, typer.Option(help="Local jobs at a time (process pool).")] = 2,
+    threads: Annotated[int, typer.Option(help="Torch threads per training job.")] = 1,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address; default: the local pool.")] = None,
     cpus_per_job: Annotated[float, typer.Option(help="CPUs Ray reserves per job.")] = 1.0,
+    data: DataOpt = None,
+    report_: Annotated[bool, typer.Option("--report/--no-report", help="Run slfm report on --results.")] = True,
 ) -> None:
-    """Train + deploy (+ intervene) every method x seed as Ray tasks (optional extra `slfm[ray]`)."""
+    """Train + deploy (+ intervene) every method x seed; reruns resume (finished steps are skipped)."""
     try:
         from slfm_cli.config import METHODS, ConfigError
         from slfm_cli.sweep import SweepJob
         from slfm_cli.sweep import sweep as run_sweep
 
-        names = [m.strip() for m in methods.split(",") if m.strip()]
-        unknown = [m for m in names if m not in METHODS]
+        def names_of(text: str) -> list[str]:
+            return list(METHODS) if text.strip() == "all" else [m.strip() for m in text.split(",") if m.strip()]
+
+        def ints(text: str, option: str) -> list[int]:
+            try:
+                return [int(x) for x in text.split(",") if x.strip()]
+            except ValueError:
+                raise ConfigError(f"{option} must be comma-separated integers, got '{text}'") from None
+
+        names, protocol = names_of(methods), names_of(intervene_methods)
+        unknown = [m for m in names + protocol if m not in METHODS]
         if unknown or not names:
             raise ConfigError(f"--methods: unknown method(s) {', '.join(unknown) or '(none given)'}")
-        try:
-            seed_list = [int(x) for x in seeds.split(",")]
-        except ValueError:
-            raise ConfigError(f"--seeds must be comma-separated integers, got '{seeds}'") from None
-        jobs = [SweepJob(task, m, s, runs, results, preset, episodes, intervene_states)
+        if workers < 1 or threads < 1 or episodes < 1 or intervene_states < 0:
+            raise ConfigError("--workers, --threads and --episodes must be >= 1, --intervene-states >= 0")
+        seed_list, with_steps = ints(seeds, "--seeds"), set(ints(trajectory_seeds, "--trajectory-seeds"))
+        _parse_sets(set_)  # refuse a malformed item before any job starts
+        jobs = [SweepJob(task, m, s, runs, results, preset, tuple(set_), episodes, s in with_steps,
+                         intervene_states if m in protocol else 0, threads, data)
                 for m in names for s in seed_list]
-        codes = run_sweep(jobs, address, cpus_per_job)
+        codes = run_sweep(jobs, workers, address, cpus_per_job)
     except _known_errors() as exc:
         _fail(str(exc))
     failed = [name for name, c in codes.items() if any(c)]
@@ -311,6 +330,8 @@ def sweep(
         typer.echo(f"{name}: {'ok' if not any(c) else 'failed (exit codes ' + str(c) + ')'}")
     if failed:
         raise typer.Exit(code=1)
+    if report_:
+        report([results], None)
 
 
 @app.command()

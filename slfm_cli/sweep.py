@@ -1,14 +1,17 @@
-"""Sweeps over methods x seeds on Ray (optional extra: `pip install 'slfm[ray]'`).
+"""Sweeps over methods x seeds: every job runs the ordinary commands in subprocesses.
 
-Each (method, seed) job runs the ordinary commands — `slfm train`, `slfm deploy`, optionally
-`slfm intervene` — in a subprocess on whatever Ray cluster `address` names (a local one by
-default), so a sweep's tables are exactly those the single commands would write.
+A job is `slfm train --resume` (finishes an interrupted run, does nothing for a finished one),
+then `slfm deploy` and, optionally, `slfm intervene`, each skipped when its table already
+exists; so a sweep's tables are exactly those the single commands write, and rerunning a
+sweep resumes it. Jobs run on a local process pool by default, or as Ray tasks on the
+cluster `address` names (optional extra `slfm[ray]`).
 """
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,48 +28,74 @@ class SweepJob:
     runs: Path
     results: Path
     preset: str | None = None
+    overrides: tuple[str, ...] = ()  # `--set` items passed to train
     episodes: int = 480
+    trajectories: bool = True  # avoiding: also write the per-step table
     intervene_states: int = 0  # 0: no intervention run
     threads: int = 1
+    data: Path | None = None
 
     @property
     def run_dir(self) -> Path:
         return self.runs / f"{self.method}-s{self.seed}"
 
-    def commands(self) -> list[list[str]]:
+    @property
+    def tag(self) -> str:
+        return f"{self.method}-s{self.seed}"
+
+    def steps(self) -> list[tuple[list[str], Path | None]]:
+        """(command, the table whose existence makes it unnecessary) in order."""
+        data = ["--data", str(self.data)] if self.data else []
         train = [*_SLFM, "train", "--task", self.task, "--method", self.method, "--seed", str(self.seed),
-                 "--out", str(self.run_dir), "--resume", "--no-progress", "--set", f"train.threads={self.threads}"]
+                 "--out", str(self.run_dir), "--resume", "--no-progress", "--set", f"train.threads={self.threads}",
+                 *data]
         if self.preset:
             train += ["--preset", self.preset]
+        for item in self.overrides:
+            train += ["--set", item]
         deploy = [*_SLFM, "deploy", "--task", self.task, "--checkpoint", str(self.run_dir), "--out",
-                  str(self.results), "--no-progress"]
+                  str(self.results), "--no-progress", *data]
         if self.task == "avoiding":
-            deploy += ["--episodes", str(self.episodes)]
-        cmds = [train, deploy]
+            deploy += ["--episodes", str(self.episodes)] + ([] if self.trajectories else ["--no-trajectories"])
+            table = self.results / f"avoiding_episodes-{self.tag}.parquet"
+        else:
+            table = self.results / f"crossing_samples-{self.tag}.parquet"
+        out = [(train, None), (deploy, table)]
         if self.intervene_states and self.task == "avoiding":
-            cmds.append([*_SLFM, "intervene", "--checkpoint", str(self.run_dir), "--out", str(self.results),
-                         "--pairs", "all", "--window", "5", "--states", str(self.intervene_states),
-                         "--no-progress"])
-        return cmds
+            out.append(([*_SLFM, "intervene", "--checkpoint", str(self.run_dir), "--out", str(self.results),
+                         "--pairs", "all", "--window", "5", "--states", str(self.intervene_states), "--no-progress",
+                         *data], self.results / f"avoiding_interventions-{self.tag}.parquet"))
+        return out
 
 
-def _run(commands: list[list[str]]) -> list[int]:
+def run_job(job: SweepJob) -> list[int]:
+    """Exit codes of the job's commands (0 for a skipped one); stops at the first failure."""
     codes = []
-    for cmd in commands:
+    for cmd, table in job.steps():
+        if table is not None and table.exists():
+            codes.append(0)
+            continue
         codes.append(subprocess.run(cmd, check=False).returncode)
         if codes[-1] != 0:
             break
     return codes
 
 
-def sweep(jobs: list[SweepJob], address: str | None = None, cpus_per_job: float = 1.0) -> dict[str, list[int]]:
-    """Run every job on Ray; returns the exit codes of each job's commands, keyed by its run folder."""
+def sweep(jobs: list[SweepJob], workers: int = 2, address: str | None = None,
+          cpus_per_job: float = 1.0) -> dict[str, list[int]]:
+    """Run every job; returns each job's exit codes keyed by its run folder.
+
+    Locally, `workers` jobs at a time on a process pool; with `address`, as Ray tasks there.
+    """
+    if address is None:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            futures = {str(job.run_dir): pool.submit(run_job, job) for job in jobs}
+            return {name: f.result() for name, f in futures.items()}
     try:
         import ray
     except ImportError:
-        raise ConfigError("slfm sweep runs on Ray, which is not installed: pip install 'slfm[ray]'") from None
-    ray.init(address=address or None, include_dashboard=False, ignore_reinit_error=True,
-             log_to_driver=True)
-    remote = ray.remote(num_cpus=cpus_per_job)(_run)
-    refs = {str(job.run_dir): remote.remote(job.commands()) for job in jobs}
+        raise ConfigError("slfm sweep --address runs on Ray, which is not installed: pip install 'slfm[ray]'") from None
+    ray.init(address=address, include_dashboard=False, ignore_reinit_error=True, log_to_driver=True)
+    remote = ray.remote(num_cpus=cpus_per_job)(run_job)
+    refs = {str(job.run_dir): remote.remote(job) for job in jobs}
     return {name: ray.get(ref) for name, ref in refs.items()}

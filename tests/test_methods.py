@@ -146,14 +146,37 @@ def test_kmeans_and_gmm_recover_separated_clusters():
 def test_sweep_jobs_are_the_single_commands(tmp_path):
     from slfm_cli.sweep import SweepJob
 
-    job = SweepJob("avoiding", "slfm", 2, tmp_path / "runs", tmp_path / "res", "cpu", 480, 100)
-    train, deploy, intervene_cmd = job.commands()
+    job = SweepJob("avoiding", "slfm", 2, tmp_path / "runs", tmp_path / "res", "cpu", ("model.width=64",), 480,
+                   False, 100)
+    (train, _), (deploy, table), (intervene_cmd, iv_table) = job.steps()
     assert train[train.index("--out") + 1] == str(tmp_path / "runs" / "slfm-s2")
-    assert train[train.index("--preset") + 1] == "cpu" and "--resume" in train
+    assert train[train.index("--preset") + 1] == "cpu" and "--resume" in train and "model.width=64" in train
     assert train[train.index("--seed") + 1] == "2" and train[train.index("--method") + 1] == "slfm"
     assert "train" in train and "deploy" in deploy and "intervene" in intervene_cmd
     assert deploy[deploy.index("--checkpoint") + 1] == str(tmp_path / "runs" / "slfm-s2")
+    assert "--no-trajectories" in deploy and table.name == "avoiding_episodes-slfm-s2.parquet"
     assert intervene_cmd[intervene_cmd.index("--states") + 1] == "100"
+    assert iv_table.name == "avoiding_interventions-slfm-s2.parquet"
+
+
+def test_local_sweep_runs_resumes_and_reports(tmp_path):
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+
+    args = ["sweep", "--task", "crossing", "--methods", "slfm,fm", "--seeds", "0", "--runs", str(tmp_path / "runs"),
+            "--results", str(tmp_path / "res"), "--set", "train.epochs=1", "--set", "data.n_samples=64",
+            "--set", "model.width=16"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    tables = sorted(p.name for p in (tmp_path / "res").glob("*.parquet"))
+    assert tables == ["crossing_paths-fm-s0.parquet", "crossing_paths-slfm-s0.parquet",
+                      "crossing_samples-fm-s0.parquet", "crossing_samples-slfm-s0.parquet"]
+    assert (tmp_path / "res" / "report.md").exists()
+    stamp = {p: p.stat().st_mtime_ns for p in (tmp_path / "res").glob("*.parquet")}
+    again = CliRunner().invoke(app, args + ["--no-report"])
+    assert again.exit_code == 0, again.output
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "res").glob("*.parquet")} == stamp  # nothing redone
 
 
 def test_sweep_without_ray_is_one_clear_error(tmp_path, monkeypatch):
@@ -171,8 +194,9 @@ def test_sweep_without_ray_is_one_clear_error(tmp_path, monkeypatch):
         return real_import(name, *args, **kwargs)
 
     monkeypatch.setattr(builtins, "__import__", no_ray)
-    result = CliRunner().invoke(app, ["sweep", "--runs", str(tmp_path), "--results", str(tmp_path)])
-    assert result.exit_code == 1 and result.stderr.strip().startswith("error: slfm sweep runs on Ray")
+    result = CliRunner().invoke(app, ["sweep", "--runs", str(tmp_path), "--results", str(tmp_path),
+                                      "--address", "ray://nowhere:10001"])
+    assert result.exit_code == 1 and result.stderr.strip().startswith("error: slfm sweep --address runs on Ray")
     result = CliRunner().invoke(app, ["sweep", "--runs", str(tmp_path), "--results", str(tmp_path),
                                       "--methods", "slfm,nope"])
     assert result.exit_code == 1 and "nope" in result.stderr
