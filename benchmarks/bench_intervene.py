@@ -16,6 +16,7 @@ from pathlib import Path
 from protocols.deploy import deploy_avoiding
 from protocols.intervene import InterveneConfig, intervene, parse_pairs
 from slfm_cli import checkpoint
+from tasks.avoiding import evaluation_backend, make_physics
 
 
 def main() -> None:
@@ -26,13 +27,15 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
-    _, _, free = deploy_avoiding(ck, args.seed, args.episodes, progress=False, keep_trajectories=False)
+    physics = make_physics(*evaluation_backend(ck.cfg.env.backend, ck.cfg.env.l3_radius), nthread=2)
+    _, _, free = deploy_avoiding(ck, args.seed, args.episodes, physics, progress=False, keep_trajectories=False)
     cfg = InterveneConfig(pairs=parse_pairs("all", ck.cfg.model.n_handles), window=5, n_states=args.states,
                           seed=args.seed)
     with tempfile.TemporaryDirectory() as tmp:
-        _, timing = intervene(ck, cfg, Path(tmp), "bench", progress=False)
+        _, timing = intervene(ck, cfg, Path(tmp), "bench", physics, progress=False)
+    physics.close()
     per_step = free["total_s"] / free["control_steps"]
-    result = {"free_episodes": args.episodes, "free_total_s": free["total_s"],
+    result = {"backend": physics.name, "free_episodes": args.episodes, "free_total_s": free["total_s"],
               "free_control_steps": free["control_steps"], "free_s_per_step": per_step,
               **{f"protocol_{k}": v for k, v in timing.items()},
               "free_s_for_branch_steps": per_step * timing["branch_steps"],
