@@ -239,3 +239,17 @@ def test_warm_start_matches_plain_mujoco_stepping(physics):
         assert np.array_equal(physics.positions(states)[0], data.qpos)
         assert np.array_equal(states[0, physics.n_mj_state :], data.qacc_warmstart)
     assert touched
+
+
+@pytest.mark.skipif(not HAVE_MODELS, reason="D3IL model files not found under the data root")
+def test_d3il_episode_alone_equals_itself_inside_a_batch_of_480():
+    """The d3il backend's batch invariance at deployment size: IK rows and MuJoCo simulations are independent."""
+    n_steps, picked = 25, [0, 137, 479]
+    actions = np.stack([wandering_actions(s, n_steps) for s in range(480)], axis=1)
+    physics = make_physics("d3il", nthread=2)
+    batch_obs = run(AvoidingEnv(480, physics), actions)
+    physics.close()
+    alone = make_physics("d3il", nthread=1)
+    for i in picked:
+        assert np.array_equal(run(AvoidingEnv(1, alone), actions[:, i:i + 1])[:, 0], batch_obs[:, i])
+    alone.close()
