@@ -1,20 +1,28 @@
 """Same-prefix counterfactual protocol on Avoiding.
 
-1. Matched states. Free rollouts of episodes 0, 1, ... (the deployment streams); the
-   decision call of an episode is its first policy call whose observed actual y lies in
-   the pre-obstacle band and whose handle distribution pi(.|s) has entropy at least
-   `entropy_threshold * ln K` (methods without a handle prior use the first call in the
-   band). The first `n_states` episodes that have one are the matched states. The search
-   advances episodes one policy call at a time and drops an episode once it has ended or
-   its actual y has passed the band's upper edge.
+1. Matched states. Free rollouts of episodes 0, 1, ... (the deployment streams). A decision
+   rule names the decision call of an episode: its first policy call, at or after call
+   `min_prefix_calls`, whose handle distribution pi(.|s) has entropy at least
+   `entropy_threshold * ln K` (methods without a handle prior skip that test) and whose
+   observed TCP y
+   - `band`: lies in the pre-obstacle band [-0.30, -0.02] (the paper's wording; the start
+     y = -0.28 lies in it, so with the default threshold this is usually the first call);
+   - `depth` (one rule per depth y_d of `depths`): is at least y_d, so the prefix reaches
+     that far into the course. All depths are searched on the same free episodes.
+   For each rule the first `n_states` episodes that have a decision call are its matched
+   states. The search advances episodes one policy call at a time and drops an episode once
+   every rule has its call or the episode has ended (or, for `band`, passed the band).
 2. Replay. Each matched episode is replayed from reset with the same streams up to, not
    including, its decision call; the replayed state equals the original rollout's.
 3. Branch. From that state every branch forces its handle (or, for FM, draws its source
    noise from a branch-specific stream) for `window` policy calls, then resumes free
    sampling. Draws are keyed by (seed, episode, call), so outside the window both branches
-   of a pair draw identical numbers and the intervention is the only difference. Each
-   handle is run once per state for the changed-handle pairs and once more, as a separate
-   row, for the same-handle control (the replay check).
+   of a pair draw identical numbers and the intervention is the only difference. Per state
+   and handle k, methods with handles run three branches: k with the shared noise (the
+   changed-handle pairs compare these across handles), k again with the shared noise (the
+   exact control: separation 0), and k with a branch-specific noise stream inside the
+   window (`same_handle_new_noise`: how much noise alone changes, with the handle held).
+   Methods without handles run K noise branches and their exact controls.
 4. Label. Route and success of each branch; `future_sep_m` is the mean distance between
    the two branches' actual positions over the control steps after the decision call,
    up to the later branch's end, a finished branch holding its final position.
@@ -22,6 +30,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
 import math
@@ -41,20 +50,54 @@ from tasks.avoiding import AvoidingEnv, route_string
 from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog
 
 BAND = (-0.30, -0.02)
+DECISION_RULES = ("band", "depth")
+NOISE_CONTROL = "same_handle_new_noise"
 
 
 @dataclass(frozen=True)
 class InterveneConfig:
     pairs: tuple[tuple[int, int], ...]
     window: int = 5
-    n_states: int = 64
+    n_states: int = 64  # matched states per decision rule (per depth)
     entropy_threshold: float = 0.5  # fraction of ln K
     candidates: int = 0  # free episodes searched for matched states; 0 = 4 * n_states
     chunk: int = 16  # matched states per resumable part
     seed: int = 0
+    decision: str = "band"
+    depths: tuple[float, ...] = ()  # decision == "depth": observed y each prefix must reach
+    min_prefix_calls: int = 0
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    def rules(self) -> list[tuple[str, float]]:
+        """(decision_rule label, depth or NaN) of every rule the states are matched under."""
+        if self.decision == "band":
+            return [("band", math.nan)]
+        return [(f"depth>={y:g}", float(y)) for y in self.depths]
+
+
+def parse_depths(text: str, decision: str) -> tuple[float, ...]:
+    """`--depths Y1,Y2,...`: increasing y values before the finish line (decision rule `depth` only)."""
+    from tasks.avoiding import SUCCESS_Y
+
+    if decision not in DECISION_RULES:
+        raise ConfigError(f"--decision must be one of {', '.join(DECISION_RULES)}, got '{decision}'")
+    if decision == "band":
+        if text.strip():
+            raise ConfigError("--depths needs --decision depth")
+        return ()
+    try:
+        depths = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise ConfigError(f"--depths must be comma-separated numbers, got '{text}'") from None
+    if not depths:
+        raise ConfigError("--decision depth needs --depths Y1,Y2,... (e.g. -0.25,-0.05,0.2)")
+    if any(not math.isfinite(y) for y in depths) or list(depths) != sorted(set(depths)):
+        raise ConfigError(f"--depths must be finite and strictly increasing, got '{text}'")
+    if depths[-1] >= SUCCESS_Y:
+        raise ConfigError(f"--depths: {depths[-1]:g} is at or past the finish line y = {SUCCESS_Y:g}")
+    return depths
 
 
 def parse_pairs(text: str, n_handles: int) -> tuple[tuple[int, int], ...]:
@@ -85,14 +128,16 @@ def intervention_kind(ck: Checkpoint) -> tuple[str, str]:
 
 def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics,
                         timing: dict | None = None) -> pd.DataFrame:
-    """Decision calls of free episodes 0..candidates-1; each episode is advanced one policy call
-    at a time and dropped as soon as its decision call is found or it can no longer have one
-    (it ended, or its actual y passed the band), so the search costs only the prefixes."""
+    """Decision calls of free episodes 0..candidates-1 under every rule of cfg; each episode is
+    advanced one policy call at a time and dropped as soon as every rule has its call or it can
+    no longer have one, so the search costs only the prefixes."""
     n_candidates = cfg.candidates or 4 * cfg.n_states
     runner = Rollouts(ck, cfg.seed, AvoidingEnv(n_candidates, physics))
     state = runner.initial(np.arange(n_candidates))
     threshold = cfg.entropy_threshold * math.log(ck.policy.n_handles) if ck.policy.has_handles else -1.0
+    rules = cfg.rules()
     found: list[dict] = []
+    resolved: set[tuple[int, int]] = set()  # (rule index, episode)
     steps = 0
     while len(state.episode):
         calls = CallLog()
@@ -100,19 +145,27 @@ def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics,
         state = runner.run(state, calls_log=calls, stop_at_call=state.calls + 1)
         steps += int((state.env.steps - before).sum())
         made = calls.frame()
-        hit = (made.y >= BAND[0]) & (made.y <= BAND[1]) & (made.entropy >= threshold)
-        for row in made[hit].itertuples():
-            found.append({"episode": row.episode, "decision_call": row.call, "decision_step": row.step,
-                          "decision_entropy": row.entropy})
-        resolved = set(made[hit].episode)
+        eligible = (made.entropy >= threshold) & (made.call >= cfg.min_prefix_calls)
+        for r, (label, depth) in enumerate(rules):
+            at = (made.y >= BAND[0]) & (made.y <= BAND[1]) if label == "band" else made.y >= depth
+            for row in made[eligible & at].itertuples():
+                if (r, row.episode) not in resolved:
+                    resolved.add((r, row.episode))
+                    found.append({"decision_rule": label, "decision_depth": depth, "episode": row.episode,
+                                  "decision_call": row.call, "decision_step": row.step,
+                                  "decision_entropy": row.entropy})
         y_now = state.history[:, -1, 3]
-        keep = [i for i, e in enumerate(state.episode)
-                if e not in resolved and not state.env.done[i] and y_now[i] <= BAND[1]]
+        keep = [i for i, e in enumerate(state.episode) if not state.env.done[i] and any(
+            (r, e) not in resolved and (label != "band" or y_now[i] <= BAND[1])
+            for r, (label, _) in enumerate(rules))]
         state = state.take(np.asarray(keep, dtype=np.int64))
     if timing is not None:
         timing["search_steps"] = steps
-    first = pd.DataFrame(found, columns=["episode", "decision_call", "decision_step", "decision_entropy"])
-    first = first.sort_values("episode").head(cfg.n_states).reset_index(drop=True)
+    columns = ["decision_rule", "decision_depth", "episode", "decision_call", "decision_step", "decision_entropy"]
+    table = pd.DataFrame(found, columns=columns)
+    order = {label: r for r, (label, _) in enumerate(rules)}
+    table = table.assign(_rule=table.decision_rule.map(order)).sort_values(["_rule", "episode"])
+    first = table.groupby("_rule", sort=True).head(cfg.n_states).drop(columns="_rule").reset_index(drop=True)
     first.insert(0, "state_id", np.arange(len(first)))
     return first
 
@@ -130,21 +183,30 @@ def _separation(pos_a: np.ndarray, pos_b: np.ndarray) -> float:
     return float(np.linalg.norm(pad(pos_a) - pad(pos_b), axis=1).mean())
 
 
+def _state_key(history: np.ndarray, commanded: np.ndarray) -> str:
+    """A short digest of a decision state's observation history (distinct physical states)."""
+    return hashlib.blake2b(np.ascontiguousarray(history).tobytes() + np.ascontiguousarray(commanded).tobytes(),
+                           digest_size=8).hexdigest()
+
+
 def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physics,
               runner_timing: dict | None = None) -> pd.DataFrame:
     K = ck.cfg.model.n_handles
     changed, control = intervention_kind(ck)
     runner = Rollouts(ck, cfg.seed, AvoidingEnv(len(states), physics))
     prefix = replay_prefix(runner, states.episode.to_numpy(), states.decision_call.to_numpy())
-    # rows per state: K primary branches (one per handle / noise branch), then K controls
-    arms = np.concatenate([np.arange(K), np.arange(K)])
+    # arms per state: K primary branches (one per handle / noise branch), K exact controls and,
+    # with handles, K same-handle branches whose noise inside the window is their own
+    handles = ck.policy.has_handles
+    arms = np.concatenate([np.arange(K)] * (3 if handles else 2))
     n_arms = len(arms)
     take = np.repeat(np.arange(len(states)), n_arms)
     branches = prefix.take(take)
     arm = np.tile(arms, len(states))
     first_call = np.repeat(states.decision_call.to_numpy(), n_arms)
-    if ck.policy.has_handles:
-        iv = Intervention(first_call=first_call, window=cfg.window, handle=arm, noise_branch=np.zeros_like(arm))
+    if handles:
+        noise = np.tile(np.r_[np.zeros(2 * K, dtype=np.int64), np.ones(K, dtype=np.int64)], len(states))
+        iv = Intervention(first_call=first_call, window=cfg.window, handle=arm, noise_branch=noise)
     else:
         iv = Intervention(first_call=first_call, window=cfg.window, handle=np.full_like(arm, -1),
                           noise_branch=arm + 1)
@@ -163,14 +225,21 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
     bounds = np.searchsorted(row_ids[order], np.arange(len(take) + 1))
     traj = [positions[order[bounds[i]:bounds[i + 1]]] for i in range(len(take))]
     routes = [route_string(row) for row in final.env.route_digits]
+    at_decision = [route_string(row) for row in prefix.env.route_digits]
     out = []
     for s_idx, st in enumerate(states.itertuples()):
         base = s_idx * n_arms
         jobs = [(changed, a, b, base + a, base + b) for a, b in cfg.pairs]
         jobs += [(control, k, k, base + k, base + K + k) for k in range(K)]
+        if handles:
+            jobs += [(NOISE_CONTROL, k, k, base + k, base + 2 * K + k) for k in range(K)]
+        key = _state_key(prefix.history[s_idx], prefix.env.commanded[s_idx])
         for kind, ha, hb, ra, rb in jobs:
-            out.append({"state_id": st.state_id, "episode": st.episode, "decision_call": st.decision_call,
-                        "decision_step": st.decision_step, "decision_entropy": st.decision_entropy,
+            out.append({"state_id": st.state_id, "decision_rule": st.decision_rule,
+                        "decision_depth": st.decision_depth, "episode": st.episode,
+                        "decision_call": st.decision_call, "decision_step": st.decision_step,
+                        "decision_entropy": st.decision_entropy, "decision_state": key,
+                        "route_at_decision": at_decision[s_idx],
                         "intervention": kind, "handle_a": ha, "handle_b": hb,
                         "route_a": routes[ra], "route_b": routes[rb],
                         "success_a": bool(final.env.success[ra]), "success_b": bool(final.env.success[rb]),
@@ -205,6 +274,9 @@ def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, phy
         write_table(states, states_file, "intervene_states", ck.cfg.to_dict())
     if len(states) == 0:
         raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
+    missing = [label for label, _ in cfg.rules() if label not in set(states.decision_rule)]
+    if missing:
+        timing["rules_without_states"] = missing  # reported as 0 rows, with a warning, by the CLI
     chunks = [states.iloc[i:i + cfg.chunk] for i in range(0, len(states), cfg.chunk)]
     from rich.progress import Progress
 

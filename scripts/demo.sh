@@ -17,7 +17,7 @@ done
 "$SLFM" report "$OUT/results" > /dev/null
 run="$OUT/avoiding-slfm"
 if [ ! -f "$run/model.safetensors" ]; then
-    "$SLFM" train --task avoiding --method slfm --seed 0 --preset cpu --epochs 80 \
+    "$SLFM" train --task avoiding --method slfm --seed 0 --preset cpu --epochs 200 \
         --set data.source=scripted --set data.n_demos=48 --set env.backend=pointmass --out "$run" --no-progress
 fi
 "$SLFM" deploy --checkpoint "$run" --episodes 96 --out "$OUT/avoiding" --no-progress

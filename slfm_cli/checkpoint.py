@@ -2,27 +2,45 @@
 
 `model.safetensors` holds the policy's tensors and, in its string metadata, the run
 config, the normaliser, task, method, commit and versions. `train_state.pt` (optimizer
-moments and the epoch) is loaded with `torch.load(weights_only=True)` for --resume.
+moments and the epoch) is loaded with `torch.load(weights_only=True)` for --resume, and
+`train_log.parquet` holds one row per trained epoch.
+
+A checkpoint write is one unit: the files are written complete into `OUT/.checkpoint-pending/`,
+that folder is renamed to `OUT/.checkpoint-commit/` (the commit point), and the files are then
+moved from it onto `OUT/` one by one (train state, log, model last). `recover` finishes an
+interrupted write: a committed set is moved into place (roll forward), a pending one is
+discarded (roll back). So whatever instant a write is killed at, `recover` leaves `OUT/` with
+either the previous or the new complete checkpoint; `train --resume` calls it first. Run
+folders without these staging folders (every folder written before them) read as they are.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
 from .config import RunConfig, from_dict
 from .data import Normalizer
 from .policy import FlowPolicy, build_policy
 from .provenance import stamp
-from .tables import atomic_path
+from .tables import write_table
 
 MODEL_FILE = "model.safetensors"
 TRAIN_STATE_FILE = "train_state.pt"
+LOG_FILE = "train_log.parquet"
+PENDING_DIR = ".checkpoint-pending"  # a write in progress; discarded by `recover`
+COMMIT_DIR = ".checkpoint-commit"  # a complete write; moved into place by `recover`
+# the order the committed files are moved in: the model last, so a folder whose model appears
+# for the first time already holds that checkpoint's train state and log
+_MOVE_ORDER = (TRAIN_STATE_FILE, LOG_FILE, MODEL_FILE)
 
 
 class CheckpointError(ValueError):
@@ -52,7 +70,13 @@ def model_path(path: Path) -> Path:
 
 
 def save(out_dir: Path, policy: FlowPolicy, cfg: RunConfig, obs_norm: Normalizer, act_norm: Normalizer,
-         epoch: int, optimizer: torch.optim.Optimizer | None = None, extra: dict | None = None) -> Path:
+         epoch: int, optimizer: torch.optim.Optimizer | None = None, extra: dict | None = None,
+         log: pd.DataFrame | None = None) -> Path:
+    """Write the model (and the optimizer state and the training log, when given) as one unit.
+
+    A file of the three that this write does not include is removed with the commit, so the
+    folder never pairs the new weights with an older train state or log.
+    """
     from safetensors.torch import save_file
 
     meta = {"config": cfg.to_dict(), "task": cfg.task, "method": cfg.method, "epoch": epoch,
@@ -60,23 +84,63 @@ def save(out_dir: Path, policy: FlowPolicy, cfg: RunConfig, obs_norm: Normalizer
             "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, **stamp(), **(extra or {})}
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     out_dir.mkdir(parents=True, exist_ok=True)
-    target = out_dir / MODEL_FILE
-    tmp = atomic_path(target)
-    state_tmp = atomic_path(out_dir / TRAIN_STATE_FILE) if optimizer is not None else None
+    recover(out_dir)  # a write interrupted earlier is finished (or discarded) first
+    pending = out_dir / PENDING_DIR
     try:
-        # both files are complete before either is replaced; the model goes first, and a
-        # resume only trusts a train state whose epoch matches the model's
-        save_file(tensors, str(tmp), metadata={"slfm": json.dumps(meta, sort_keys=True)})
-        if state_tmp is not None:
-            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch}, state_tmp)
-        os.replace(tmp, target)
-        if state_tmp is not None:
-            os.replace(state_tmp, out_dir / TRAIN_STATE_FILE)
+        pending.mkdir()
+        save_file(tensors, str(pending / MODEL_FILE), metadata={"slfm": json.dumps(meta, sort_keys=True)})
+        if optimizer is not None:
+            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch}, pending / TRAIN_STATE_FILE)
+        if log is not None:
+            write_table(log, pending / LOG_FILE, "train_log", cfg.to_dict())
+        for name in _MOVE_ORDER:
+            if (pending / name).exists():
+                _fsync(pending / name)
+            else:  # an empty marker: this checkpoint has no such file, remove an older one
+                (pending / f"{name}.absent").touch()
+        _fsync(pending)
+    except BaseException:
+        shutil.rmtree(pending, ignore_errors=True)
+        raise
+    os.replace(pending, out_dir / COMMIT_DIR)  # the commit point
+    _fsync(out_dir)
+    recover(out_dir)
+    return out_dir / MODEL_FILE
+
+
+def recover(out_dir: Path) -> None:
+    """Finish a checkpoint write that was interrupted: roll a committed one forward, drop a pending one.
+
+    Idempotent, and itself safe to interrupt at any point (a later call finishes the job).
+    """
+    out_dir = Path(out_dir)
+    commit = out_dir / COMMIT_DIR
+    if commit.is_dir():
+        for name in _MOVE_ORDER:
+            if (commit / name).exists():
+                os.replace(commit / name, out_dir / name)
+            elif (commit / f"{name}.absent").exists():
+                (out_dir / name).unlink(missing_ok=True)
+                (commit / f"{name}.absent").unlink()
+        _fsync(out_dir)
+        shutil.rmtree(commit)
+    pending = out_dir / PENDING_DIR
+    if pending.exists():
+        shutil.rmtree(pending)
+
+
+def _fsync(path: Path) -> None:
+    """Flush a file or a folder (its entries) to disk, where the platform allows it."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
     finally:
-        tmp.unlink(missing_ok=True)
-        if state_tmp is not None:
-            state_tmp.unlink(missing_ok=True)
-    return target
+        os.close(fd)
 
 
 def load(path: Path, expect_task: str | None = None) -> Checkpoint:
@@ -114,10 +178,56 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
 
 
 def load_train_state(out_dir: Path) -> dict | None:
-    path = out_dir / TRAIN_STATE_FILE
-    if not path.exists():
+    """The optimizer state and epoch in `out_dir/train_state.pt`, or None when there is none.
+
+    Loaded with `torch.load(weights_only=True)`; a file that is refused, truncated or not of
+    the expected structure (a dict with an `optimizer` state dict and an integer `epoch`) is a
+    one-line CheckpointError.
+    """
+    path = Path(out_dir) / TRAIN_STATE_FILE
+    if not path.exists() and not path.is_symlink():
         return None
+    if not path.is_file():
+        raise CheckpointError(f"training state {path} is not a regular file")
     try:
-        return torch.load(path, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any failure here means a corrupt file
-        raise CheckpointError(f"training state {path} is corrupt ({exc})") from None
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except Exception as exc:  # noqa: BLE001 - any failure here means a file we cannot trust
+        raise CheckpointError(f"training state {path} {_load_failure(exc)}") from None
+    problem = _train_state_problem(state)
+    if problem:
+        raise CheckpointError(f"training state {path} is not an slfm training state ({problem})")
+    return state
+
+
+def _load_failure(exc: Exception) -> str:
+    """One line on why torch.load refused a file, without torch's advice to load it unsafely."""
+    text = str(exc)
+    found = re.search(r"\bGLOBAL ([\w.]+)", text)
+    if found:
+        return f"was refused: it names the global {found.group(1)}, which no training state holds"
+    if "weights_only" in text or "Weights only load failed" in text:
+        return "was refused by the safe loader (it holds objects a training state never holds)"
+    first = text.strip().splitlines()[0] if text.strip() else type(exc).__name__
+    return f"is truncated or corrupt ({first[:200]})"
+
+
+def _train_state_problem(state) -> str | None:
+    if not isinstance(state, dict):
+        return f"a {type(state).__name__}, not a dict"
+    missing = [k for k in ("optimizer", "epoch") if k not in state]
+    if missing:
+        return f"no {' or '.join(repr(k) for k in missing)} entry"
+    epoch = state["epoch"]
+    if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
+        return f"epoch is {epoch!r}, not a non-negative integer"
+    opt = state["optimizer"]
+    if not isinstance(opt, dict) or not isinstance(opt.get("state"), dict) \
+            or not isinstance(opt.get("param_groups"), list):
+        return "optimizer is not an optimizer state dict with 'state' and 'param_groups'"
+    for group in opt["param_groups"]:
+        if not isinstance(group, dict) or not isinstance(group.get("params"), list):
+            return "an optimizer parameter group without a 'params' list"
+    for key, value in opt["state"].items():
+        if not isinstance(value, dict) or not all(isinstance(v, torch.Tensor | float | int) for v in value.values()):
+            return f"optimizer state of parameter {key!r} is not a dict of tensors"
+    return None

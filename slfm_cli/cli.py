@@ -183,6 +183,11 @@ def intervene(
     candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
     chunk: Annotated[int, typer.Option(help="Matched states per resumable part.")] = 16,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
+    decision: Annotated[str, typer.Option(
+        help="Decision rule: band (first call in the pre-obstacle band) | depth (first call past each --depths y).")
+                        ] = "band",
+    depths: Annotated[str, typer.Option(help="--decision depth: increasing y values, e.g. -0.25,-0.05,0.2.")] = "",
+    min_prefix_calls: Annotated[int, typer.Option(help="Decision call index at least this (any rule).")] = 0,
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -193,13 +198,19 @@ def intervene(
     try:
         from slfm_cli import checkpoint as ck_mod
         from slfm_cli.config import ConfigError
+        from tasks.avoiding import MAX_STEPS
 
-        if window < 1:
-            raise ConfigError("--window must be >= 1")
-        if states < 1 or chunk < 1 or candidates < 0:
-            raise ConfigError("--states and --chunk must be >= 1, --candidates >= 0")
+        if not 1 <= window <= MAX_STEPS:
+            raise ConfigError(f"--window must lie in [1, {MAX_STEPS}] (policy calls)")
+        if not 0 <= min_prefix_calls < MAX_STEPS:
+            raise ConfigError(f"--min-prefix-calls must lie in [0, {MAX_STEPS})")
+        if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
+            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
         if not 0.0 <= entropy_threshold <= 1.0:
             raise ConfigError("--entropy-threshold must lie in [0, 1]")
+        from protocols.intervene import parse_depths
+
+        depth_list = parse_depths(depths, decision)
         ck = ck_mod.load(checkpoint, expect_task="avoiding")
         from protocols.intervene import InterveneConfig, parse_pairs
         from protocols.intervene import intervene as run_intervene
@@ -207,7 +218,8 @@ def intervene(
         eval_seed = ck.cfg.seed if seed is None else seed
         cfg = InterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window,
                               n_states=states, entropy_threshold=entropy_threshold, candidates=candidates,
-                              chunk=chunk, seed=eval_seed)
+                              chunk=chunk, seed=eval_seed, decision=decision, depths=depth_list,
+                              min_prefix_calls=min_prefix_calls)
         tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
@@ -216,6 +228,8 @@ def intervene(
             physics.close()
     except _known_errors() as exc:
         _fail(str(exc))
+    for label in timing.get("rules_without_states", []):
+        typer.echo(f"warning: no free episode has a decision call under rule '{label}': it has 0 rows", err=True)
     typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
 
 

@@ -2,33 +2,73 @@
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
-from .tables import TableError, atomic_path, read_table, save_figure, table_kind
+from .tables import META_KEY, TableError, atomic_path, read_table, save_figure
 
 METHOD_ORDER = ["slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling", "z-field"]
 
 
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
-    """All slfm tables under `dirs`, concatenated by kind."""
+    """All slfm tables under `dirs`, concatenated by kind.
+
+    Training logs and readable Parquet files without slfm metadata are skipped; a `*.parquet`
+    entry that cannot be read (truncated, a dangling link, a folder, corrupt metadata) is a
+    TableError naming it, so a report never silently covers fewer runs than the folders hold.
+    """
     found: dict[str, list[pd.DataFrame]] = {}
     for d in dirs:
         if not d.exists():
             raise TableError(f"report: folder not found: {d}")
         for path in sorted(d.glob("*.parquet")):
-            kind = table_kind(path)
+            kind = _kind_or_fail(path)
             if kind is None or kind == "train_log":
                 continue
-            df, meta = read_table(path)
+            try:
+                df, meta = read_table(path)
+            except TableError as exc:
+                raise TableError(f"report: {_first_line(exc)}") from None
+            except pa.ArrowException as exc:
+                raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
             if kind.startswith("avoiding_"):
                 df = _label_avoiding_rows(df, meta)
             found.setdefault(kind, []).append(df)
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
     return {k: pd.concat(v, ignore_index=True) for k, v in found.items()}
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _kind_or_fail(path: Path) -> str | None:
+    """The slfm kind of the Parquet file at path, None for a readable Parquet file that is not ours."""
+    if not path.is_file():
+        what = ("a dangling link" if path.is_symlink() and not path.exists()
+                else "a folder" if path.is_dir() else "not a regular file")
+        raise TableError(f"report: cannot read {path}: {what}")
+    try:
+        raw = (pq.read_schema(path).metadata or {}).get(META_KEY)
+    except (OSError, pa.ArrowException) as exc:
+        raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
+    if raw is None:
+        return None
+    try:
+        meta = json.loads(raw)
+        kind = meta["kind"]
+    except (ValueError, KeyError, TypeError):
+        raise TableError(f"report: {path} has corrupt slfm metadata") from None
+    if not isinstance(kind, str):
+        raise TableError(f"report: {path} has corrupt slfm metadata (kind {kind!r})")
+    return kind
 
 
 def _label_avoiding_rows(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
@@ -45,7 +85,9 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
         df["backend"] = meta.get("backend", "pointmass")
     if "l3_radius" not in df.columns:
         df["l3_radius"] = meta.get("l3_radius", 0.025)
-    df["preset"] = preset_of(meta.get("config"), AvoidingTask().defaults())
+    config = meta.get("config") or {}
+    df["preset"] = preset_of(config, AvoidingTask().defaults())
+    df["execute_steps"] = int(config.get("data", {}).get("execute_steps", 1))
     return df
 
 
@@ -130,13 +172,15 @@ def build_report(dirs: list[Path], out: Path) -> str:
         sections.append(crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out))
     if "avoiding_episodes" in tables:
         from .report_avoiding import avoiding_section
+        from .report_mi import mi_section
 
         sections.append(avoiding_section(tables["avoiding_episodes"], tables.get("avoiding_steps"), out))
+        sections.append(mi_section(tables["avoiding_episodes"], out))
     if "avoiding_interventions" in tables:
-        from .report_avoiding import intervention_section
+        from .report_protocol import intervention_section
 
-        sections.append(intervention_section(tables["avoiding_interventions"]))
-    text = "\n\n".join(sections).strip() + "\n"
+        sections.append(intervention_section(tables["avoiding_interventions"], out))
+    text = "\n\n".join(s for s in sections if s).strip() + "\n"
     target = out / "report.md"
     tmp = atomic_path(target)
     try:

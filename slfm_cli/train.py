@@ -15,9 +15,9 @@ from . import checkpoint, rng
 from .config import RunConfig
 from .data import Dataset, Normalizer
 from .policy import TrainDraws, build_policy
-from .tables import read_table, write_table
+from .tables import TableError, read_table
 
-LOG_FILE = "train_log.parquet"
+LOG_FILE = checkpoint.LOG_FILE
 
 
 class TrainingError(RuntimeError):
@@ -70,19 +70,7 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     start_epoch, log_rows = 0, []
     if resume:
-        state = checkpoint.load_train_state(out_dir)
-        if state is not None:
-            ck = checkpoint.load(out_dir, expect_task=cfg.task)
-            if replace(ck.cfg, train=cfg.train) != cfg or ck.cfg.train.batch_size != tc.batch_size:
-                raise TrainingError(f"--resume: the checkpoint in {out_dir} was made with a different config")
-            policy.load_state_dict(ck.policy.state_dict())
-            optimizer.load_state_dict(state["optimizer"])
-            start_epoch = int(state["epoch"])
-            if start_epoch != ck.epoch:
-                raise TrainingError(f"--resume: {out_dir} holds weights of epoch {ck.epoch} but optimizer "
-                                    f"state of epoch {start_epoch}")
-            if (out_dir / LOG_FILE).exists():
-                log_rows = read_table(out_dir / LOG_FILE)[0].to_dict("records")[:start_epoch]
+        start_epoch, log_rows = _resume_state(cfg, out_dir, policy, optimizer)
     n = len(data)
     batch = min(tc.batch_size, n)
     steps_per_epoch = math.ceil(n / batch)
@@ -117,10 +105,68 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
             last = epoch + 1 == tc.epochs
             if last or (epoch + 1) % tc.checkpoint_every == 0:
                 policy.cpu()
-                checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer)
+                # weights, optimizer state and log are written as one unit (see checkpoint.save)
+                checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer,
+                                log=pd.DataFrame(log_rows))
                 policy.to(device)
-                write_table(pd.DataFrame(log_rows), out_dir / LOG_FILE, "train_log", cfg.to_dict())
     return TrainResult(out_dir=out_dir, epochs=tc.epochs, seconds=time.perf_counter() - t0, final=parts_mean)
+
+
+def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int, list[dict]]:
+    """Load the checkpoint in out_dir into policy and optimizer; the epoch it ends and its log rows.
+
+    A folder without a checkpoint starts fresh (epoch 0). A folder with weights but no usable
+    train state, or whose log does not cover the checkpoint's epochs, is refused: continuing it
+    could not reproduce an uninterrupted run, and retraining would overwrite a finished model.
+    """
+    out_dir = Path(out_dir)
+    if out_dir.is_dir():
+        checkpoint.recover(out_dir)  # finish (or discard) a checkpoint write that was killed
+    model = out_dir / checkpoint.MODEL_FILE
+    state_file = out_dir / checkpoint.TRAIN_STATE_FILE
+    fix = (f"to train this run again from scratch remove {out_dir} or choose another --out; "
+           f"to keep its model as it is, just deploy it")
+    try:
+        state = checkpoint.load_train_state(out_dir)
+    except checkpoint.CheckpointError as exc:
+        if not model.exists():
+            raise
+        raise TrainingError(f"--resume: {out_dir} holds {checkpoint.MODEL_FILE} but no usable "
+                            f"{checkpoint.TRAIN_STATE_FILE} ({exc}); {fix}") from None
+    if state is None:
+        if model.exists() or model.is_symlink():
+            raise TrainingError(f"--resume: {out_dir} holds {checkpoint.MODEL_FILE} but no "
+                                f"{checkpoint.TRAIN_STATE_FILE}, so the run cannot be continued; {fix}")
+        return 0, []  # nothing to continue: a fresh run
+    if not model.exists():
+        raise TrainingError(f"--resume: {out_dir} holds {state_file.name} but no {checkpoint.MODEL_FILE}; "
+                            f"delete {state_file} to train this run from scratch")
+    ck = checkpoint.load(out_dir, expect_task=cfg.task)
+    if replace(ck.cfg, train=cfg.train) != cfg or ck.cfg.train.batch_size != cfg.train.batch_size:
+        raise TrainingError(f"--resume: the checkpoint in {out_dir} was made with a different config")
+    start_epoch = int(state["epoch"])
+    if start_epoch != ck.epoch:
+        raise TrainingError(f"--resume: {out_dir} holds weights of epoch {ck.epoch} but optimizer "
+                            f"state of epoch {start_epoch}")
+    policy.load_state_dict(ck.policy.state_dict())
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+    except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+        raise TrainingError(f"--resume: the optimizer state in {state_file} does not fit the model "
+                            f"({str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}); "
+                            f"{fix}") from None
+    log_rows: list[dict] = []
+    log_file = out_dir / LOG_FILE
+    if start_epoch > 0:
+        try:
+            log_rows = read_table(log_file)[0].to_dict("records")[:start_epoch] if log_file.exists() else []
+        except TableError as exc:
+            raise TrainingError(f"--resume: {exc}".splitlines()[0] + f"; {fix}") from None
+        epochs = [int(r.get("epoch", -1)) for r in log_rows]
+        if epochs != list(range(1, start_epoch + 1)):
+            raise TrainingError(f"--resume: {log_file} does not hold the log of epochs 1-{start_epoch} of the "
+                                f"checkpoint (its write was interrupted), so the log cannot be continued; {fix}")
+    return start_epoch, log_rows
 
 
 def _progress(enabled: bool):

@@ -167,3 +167,101 @@ def test_failed_train_state_save_leaves_no_tmp(tmp_path, monkeypatch):
         make_checkpoint(tmp_path)
     leftovers = [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
     assert leftovers == []
+
+
+class _CallsSystem:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_refused_train_state_is_one_line_without_torch_advice(tmp_path):
+    make_checkpoint(tmp_path)
+    marker = tmp_path / "marker"
+    torch.save({"optimizer": _CallsSystem(marker), "epoch": 7}, tmp_path / checkpoint.TRAIN_STATE_FILE)
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load_train_state(tmp_path)
+    msg = one_line_error(e)
+    assert "weights_only" not in msg and "trusted source" not in msg
+    assert "system" in msg and checkpoint.TRAIN_STATE_FILE in msg
+    assert not marker.exists()
+
+
+def _valid_optimizer_state():
+    return torch.optim.AdamW(build_policy(tiny_cfg(), 1, 2).parameters()).state_dict()
+
+
+@pytest.mark.parametrize("state", [
+    [1, 2],
+    "epoch 7",
+    {"epoch": 7},
+    {"optimizer": "adam"},
+    {"optimizer": {}, "epoch": 7},
+    {"optimizer": {"state": {}, "param_groups": {}}, "epoch": 7},
+    {"optimizer": {"state": {}, "param_groups": [{"lr": 1.0}]}, "epoch": 7},
+    {"optimizer": {"state": {0: [1.0]}, "param_groups": []}, "epoch": 7},
+    {"optimizer": "valid", "epoch": "7"},
+    {"optimizer": "valid", "epoch": True},
+    {"optimizer": "valid", "epoch": -1},
+    {"optimizer": "valid", "epoch": 7.0},
+])
+def test_train_state_of_wrong_structure(tmp_path, state):
+    make_checkpoint(tmp_path)
+    if isinstance(state, dict) and state.get("optimizer") == "valid":
+        state = {**state, "optimizer": _valid_optimizer_state()}
+    torch.save(state, tmp_path / checkpoint.TRAIN_STATE_FILE)
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load_train_state(tmp_path)
+    assert "not an slfm training state" in one_line_error(e)
+
+
+def test_valid_train_state_passes_the_structure_check(tmp_path):
+    make_checkpoint(tmp_path)
+    torch.save({"optimizer": _valid_optimizer_state(), "epoch": 0}, tmp_path / checkpoint.TRAIN_STATE_FILE)
+    assert checkpoint.load_train_state(tmp_path)["epoch"] == 0
+
+
+def test_truncated_train_state_is_one_line(tmp_path):
+    make_checkpoint(tmp_path)
+    file = tmp_path / checkpoint.TRAIN_STATE_FILE
+    blob = file.read_bytes()
+    for cut in (len(blob) // 2, 10, 0):
+        file.write_bytes(blob[:cut])
+        with pytest.raises(CheckpointError) as e:
+            checkpoint.load_train_state(tmp_path)
+        assert "truncated or corrupt" in one_line_error(e)
+    file.unlink()
+    file.mkdir()
+    with pytest.raises(CheckpointError, match="not a regular file"):
+        checkpoint.load_train_state(tmp_path)
+
+
+def test_save_leaves_only_the_checkpoint_files(tmp_path):
+    make_checkpoint(tmp_path)
+    make_checkpoint(tmp_path)
+    assert {p.name for p in tmp_path.iterdir()} == {checkpoint.MODEL_FILE, checkpoint.TRAIN_STATE_FILE}
+    # a model-only write removes the older train state with the same commit: never a mismatched pair
+    make_checkpoint(tmp_path, optimizer=False)
+    assert {p.name for p in tmp_path.iterdir()} == {checkpoint.MODEL_FILE}
+
+
+def test_recover_rolls_a_committed_write_forward_and_a_pending_one_back(tmp_path):
+    make_checkpoint(tmp_path)
+    old = (tmp_path / checkpoint.MODEL_FILE).read_bytes()
+    pending = tmp_path / checkpoint.PENDING_DIR
+    pending.mkdir()
+    (pending / checkpoint.MODEL_FILE).write_bytes(b"half a file")
+    checkpoint.recover(tmp_path)
+    assert not pending.exists() and (tmp_path / checkpoint.MODEL_FILE).read_bytes() == old
+    commit = tmp_path / checkpoint.COMMIT_DIR
+    commit.mkdir()
+    (commit / checkpoint.MODEL_FILE).write_bytes(old + b"new")
+    (commit / f"{checkpoint.TRAIN_STATE_FILE}.absent").touch()
+    checkpoint.recover(tmp_path)
+    checkpoint.recover(tmp_path)  # idempotent
+    assert {p.name for p in tmp_path.iterdir()} == {checkpoint.MODEL_FILE}
+    assert (tmp_path / checkpoint.MODEL_FILE).read_bytes() == old + b"new"

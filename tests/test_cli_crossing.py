@@ -172,7 +172,7 @@ def test_report_errors(tmp_path):
     single_error(invoke("report", empty), "no slfm result tables")
     single_error(invoke("report", tmp_path / "missing"), "folder not found")
     (empty / "junk.parquet").write_bytes(b"PAR1 not really")
-    single_error(invoke("report", empty), "no slfm result tables")
+    single_error(invoke("report", empty), "junk.parquet")  # an unreadable table is named, never skipped
     assert sorted(p.name for p in empty.iterdir()) == ["junk.parquet"]
 
 

@@ -259,11 +259,17 @@ def test_final_table_shape(tables, method):
     table = tables[method]
     assert set(COLUMNS) <= set(table.columns)
     changed, control = ("change_handle", "same_handle") if method == "slfm" else ("noise_resample", "same_noise")
-    assert set(table.intervention) == {changed, control}
+    kinds = {changed, control} | ({iv_mod.NOISE_CONTROL} if method == "slfm" else set())
+    assert set(table.intervention) == kinds
     assert table.state_id.nunique() == 6 and (table.method == method).all() and (table.seed == 0).all()
+    assert (table.decision_rule == "band").all() and table.decision_depth.isna().all()
     for _, g in table.groupby("state_id"):
         ch, co = g[g.intervention == changed], g[g.intervention == control]
         assert len(ch) == 6 and len(co) == 4
+        assert g.decision_state.nunique() == 1 and g.route_at_decision.nunique() == 1
+        if method == "slfm":  # the same handle held with its own noise inside the window
+            noise = g[g.intervention == iv_mod.NOISE_CONTROL]
+            assert sorted(noise.handle_a) == [0, 1, 2, 3] and (noise.handle_a == noise.handle_b).all()
         assert sorted(zip(ch.handle_a, ch.handle_b, strict=True)) == list(itertools.combinations(range(4), 2))
         assert sorted(co.handle_a) == [0, 1, 2, 3] and (co.handle_a == co.handle_b).all()
         assert g.decision_step.nunique() == 1
@@ -320,3 +326,45 @@ def test_resume_after_interruption(cks, tables, tmp_path, monkeypatch):
     pd.testing.assert_frame_equal(resumed, tables["slfm"])
     assert not resumed.duplicated(["state_id", "intervention", "handle_a", "handle_b"]).any()
     assert not parts.exists()
+
+
+# --- decision rules ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("text,decision,needle", [
+    ("", "depth", "needs --depths"), ("0.1,-0.1", "depth", "strictly increasing"), ("0.1,0.1", "depth", "strictly"),
+    ("-0.2,0.4", "depth", "finish line"), ("a", "depth", "numbers"), ("-0.2", "band", "needs --decision depth"),
+    ("", "deep", "--decision must be one of")])
+def test_parse_depths_rejects(text, decision, needle):
+    with pytest.raises(ConfigError, match=needle):
+        iv_mod.parse_depths(text, decision)
+
+
+def test_depth_rule_finds_prefixes_past_each_depth(cks, physics, tmp_path):
+    """Every depth past the start gives decision calls after a real prefix, from the same free episodes."""
+    depths = (-0.25, -0.2)
+    cfg = cfg_for(decision="depth", depths=depths, entropy_threshold=0.0, n_states=4, candidates=6)
+    path, _ = intervene(cks["slfm"], cfg, tmp_path, "d", physics, progress=False)
+    table = pd.read_parquet(path)
+    assert set(table.decision_rule) == {"depth>=-0.25", "depth>=-0.2"}
+    for _, g in table.groupby("decision_depth"):
+        assert (g.decision_step > 0).all() and g.state_id.nunique() == 4
+    # a deeper rule never decides earlier in the same episode
+    first = table.drop_duplicates(["decision_rule", "episode"]).pivot(index="episode", columns="decision_depth",
+                                                                         values="decision_call").dropna()
+    assert (first[-0.2] >= first[-0.25]).all()
+    control = table[table.intervention == "same_handle"]
+    assert (control.future_sep_m == 0.0).all() and (control.route_a == control.route_b).all()
+
+
+def test_min_prefix_calls_delays_the_band_decision(cks, physics, tmp_path):
+    cfg = cfg_for(min_prefix_calls=3, entropy_threshold=0.0, n_states=3, candidates=4)
+    path, _ = intervene(cks["fm"], cfg, tmp_path, "m", physics, progress=False)
+    table = pd.read_parquet(path)
+    assert (table.decision_call >= 3).all()
+
+
+def test_cli_depth_errors_before_any_work(runs, tmp_path):
+    result = runner.invoke(app, ["intervene", "--checkpoint", str(runs["slfm"]), "--out", str(tmp_path / "o"),
+                                 "--decision", "depth", "--depths", "0.2,-0.1"])
+    single_error(result, "strictly increasing")
+    assert not (tmp_path / "o").exists()

@@ -8,7 +8,9 @@ import numpy as np
 import pandas as pd
 
 from slfm_cli.report import build_report
-from slfm_cli.report_avoiding import bootstrap_ci, intervention_section, per_seed
+from slfm_cli.report_avoiding import per_seed
+from slfm_cli.report_mi import mi_table, mutual_information
+from slfm_cli.report_protocol import intervention_section, two_level_bootstrap
 from slfm_cli.tables import write_table
 
 LABELLED = {"backend": "d3il", "l3_radius": 0.025, "preset": "cpu"}  # the columns `collect` adds
@@ -45,6 +47,7 @@ def pairs_table(kind: str, n_states: int, changed: bool, success: bool) -> pd.Da
 def test_intervention_section_metrics_and_paper_values():
     df = pd.concat([pairs_table("change_handle", 10, True, True), pairs_table("same_handle", 10, False, True)])
     text = intervention_section(df)
+    assert "decision rule `band`" in text
     change = next(line for line in text.splitlines() if "change_handle" in line)
     assert "0.250 (0.250–0.250) [0.287]" in change  # future separation, CI, paper
     assert "1.000 (1.000–1.000) [0.911]" in change and "[0.578]" in change
@@ -52,12 +55,46 @@ def test_intervention_section_metrics_and_paper_values():
     assert "0.000 (0.000–0.000) [0.000]" in same
 
 
-def test_bootstrap_interval_is_deterministic_and_brackets_the_mean():
-    values = np.r_[np.ones(30), np.zeros(70)]
-    clusters = np.arange(100) // 2
-    lo, hi = bootstrap_ci(values, clusters, "t")
-    assert (lo, hi) == bootstrap_ci(values, clusters, "t")
-    assert lo < 0.3 < hi and hi - lo < 0.3
+def test_two_level_bootstrap_is_deterministic_and_covers_seed_spread():
+    rng = np.random.default_rng(0)
+    states = np.tile(np.arange(50), 3)
+    seeds = np.repeat([0, 1, 2], 50)
+    values = (rng.uniform(size=150) < np.repeat([0.2, 0.5, 0.8], 50)).astype(float)  # seeds differ a lot
+    reps = two_level_bootstrap(values, seeds, states, "t")
+    assert np.array_equal(reps, two_level_bootstrap(values, seeds, states, "t"))
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    assert lo < values.mean() < hi
+    # one seed only: the interval reflects the states alone and is narrower than across distinct seeds
+    one = two_level_bootstrap(values[:50], seeds[:50], states[:50], "t")
+    assert np.percentile(one, 97.5) - np.percentile(one, 2.5) < hi - lo
+    # every state's pairs move together: constant within a state means no within-state noise
+    assert np.allclose(two_level_bootstrap(np.ones(150), seeds, states, "t"), 1.0)
+
+
+def test_mutual_information_oracles():
+    rng = np.random.default_rng(1)
+    x = rng.integers(0, 4, 4000)
+    assert abs(mutual_information(x, rng.integers(0, 3, 4000))) < 0.01  # independent: ~0 after correction
+    h = -np.log(0.25)
+    assert abs(mutual_information(x, x) - h) < 0.01  # Y = X: I = H(X) = ln 4
+    assert abs(mutual_information(x, x % 2) - np.log(2)) < 0.01  # Y a function of X taking 2 equal values
+
+
+def test_mi_table_finds_the_step_where_the_handle_decides_the_route():
+    """Synthetic deployments: the handle drawn at call 3 sets digit 0, later handles are noise."""
+    rng = np.random.default_rng(2)
+    rows = []
+    for seed in (0, 1):
+        for e in range(300):
+            h = rng.integers(0, 4, 20).astype(np.int16)
+            route = f"{int(h[3] >= 2)}{rng.integers(0, 3)}{rng.integers(0, 4)}"
+            rows.append({"method": "slfm", "seed": seed, "episode": e, "route": route, "success": True,
+                         "steps": 80, "handles": h, **LABELLED, "execute_steps": 4})
+    table = mi_table(pd.DataFrame(rows))
+    d0 = table[table.target == "digit0"].set_index("step")
+    assert d0.loc[12:15, "mi_nats"].min() > 0.5 and (d0.loc[12:15, "ci_lo"] > d0.loc[12:15, "null_95"]).all()
+    assert d0.drop(index=range(12, 16)).mi_nats.max() < 0.05
+    assert table[table.target == "success"].mi_nats.abs().max() < 1e-9  # success constant: no information
 
 
 def test_report_writes_markdown_with_reference_rows(tmp_path):
@@ -80,3 +117,21 @@ def test_report_never_mixes_backends_in_a_row(tmp_path):
     pointmass = text.index("point-mass surrogate backend")
     rows = [line for line in text.splitlines() if line.startswith("| FM |")]
     assert len(rows) == 2 and "| 1.000 |" in rows[0] and "| 0.000 |" in rows[1] and d3il < pointmass
+
+
+def test_depth_rules_contrasts_split_and_figure(tmp_path):
+    parts = []
+    for depth in (-0.2, 0.03):
+        for method, kind, changed in (("slfm", "change_handle", True), ("slfm", "same_handle_new_noise", False),
+                                      ("fm", "noise_resample", False)):
+            t = pairs_table(kind, 12, changed, success=False).assign(method=method, decision_depth=depth,
+                                                                     decision_rule=f"depth>={depth:g}")
+            parts.append(t)
+    text = intervention_section(pd.concat(parts), tmp_path)
+    assert text.index("decision rule `depth>=-0.2`") < text.index("decision rule `depth>=0.03`")
+    handle_vs_fm = [line for line in text.splitlines() if line.startswith("| SL-FM handle − FM noise")]
+    assert len(handle_vs_fm) == 2 and all("+1.000 (+1.000–+1.000, handle more)" in line for line in handle_vs_fm)
+    # route changes with one failing branch are split out (success_a False, success_b True)
+    change = next(line for line in text.splitlines() if "| change_handle |" in line)
+    assert "| 0.000 / 1.000 / 0.000 |" in change
+    assert (tmp_path / "intervention_depth.png").stat().st_size > 0

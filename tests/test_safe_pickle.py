@@ -70,3 +70,29 @@ def test_error_is_a_value_error_with_one_line_message(tmp_path):
         load_numpy_pickle(path)
     assert "\n" not in str(info.value)
     assert str(path) in str(info.value)
+
+
+def test_real_d3il_files_load_exactly_as_an_unrestricted_unpickler_loads_them():
+    from tasks.avoiding_data import avoiding_data_dir
+
+    files = sorted(avoiding_data_dir().glob("env_*.pkl"))
+    if not files:
+        pytest.skip(f"D3IL data not found at {avoiding_data_dir()}")
+    assert len(files) == 96
+    for path in files:
+        ours = load_numpy_pickle(path)
+        with path.open("rb") as fh:
+            reference = pickle.load(fh)  # the trusted dataset, to compare against
+        assert ours.keys() == reference.keys() and ours["robot"].keys() == reference["robot"].keys()
+        for key, value in reference["robot"].items():
+            got = ours["robot"][key]
+            assert type(got) is np.ndarray and got.dtype == value.dtype and got.shape == value.shape
+            np.testing.assert_array_equal(got, value)
+
+
+def test_numpy_scalar_and_protocol5_buffers_round_trip(tmp_path):
+    obj = {"s": np.float32(2.5), "i": np.int64(-3), "a": np.arange(6, dtype=np.uint16).reshape(2, 3)}
+    loaded = load_numpy_pickle(_write(tmp_path / "ok.pkl", obj, protocol=5))
+    assert loaded["s"] == obj["s"] and loaded["s"].dtype == np.float32 and loaded["i"] == -3
+    np.testing.assert_array_equal(loaded["a"], obj["a"])
+    assert loaded["a"].flags.writeable

@@ -1,0 +1,197 @@
+"""Same-prefix protocol sections of the report: per-rule tables, handle-vs-noise contrasts, depth figure.
+
+Uncertainty is a two-level bootstrap: training seeds are resampled, then matched states within
+each drawn seed (a state's pairs stay together), so the interval covers both the variation
+between trained policies and between decision states. Per-seed means are listed beside it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .report_avoiding import BACKEND_LABELS, GROUP, LABELS, PAPER_INTERVENTION
+from .tables import save_figure
+
+METRICS = ("future_sep_m", "route_changed", "both_success", "both_success_route_change")
+N_BOOTSTRAP = 2000
+KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_noise", "same_noise", "same_handle"]
+METHOD_ORDER = ["fm", "cpd", "z-field", "mm-fm", "modal-coupling", "slfm-nolift", "slfm"]  # the paper's order
+CHANGED = {"slfm": "change_handle", "fm": "noise_resample", "z-field": "change_z"}
+
+
+def prepare(pairs: pd.DataFrame) -> pd.DataFrame:
+    df = pairs.copy()
+    for column, default in (("decision_rule", "band"), ("decision_depth", np.nan)):
+        if column not in df.columns:  # tables made before decision rules were named
+            df[column] = default
+    df["route_changed"] = (df.route_a != df.route_b).astype(float)
+    df["both_success"] = (df.success_a & df.success_b).astype(float)
+    df["both_success_route_change"] = df.both_success * df.route_changed
+    df["one_fails_route_change"] = df.route_changed * (df.success_a != df.success_b)
+    df["both_fail_route_change"] = df.route_changed * (~df.success_a & ~df.success_b)
+    df["cluster"] = df.seed.astype(str) + "/" + df.state_id.astype(str)
+    return df
+
+
+def two_level_bootstrap(values: np.ndarray, seeds: np.ndarray, states: np.ndarray, purpose: str,
+                        n_boot: int = N_BOOTSTRAP) -> np.ndarray:
+    """Bootstrap replicates of the mean: seeds drawn with replacement, then states within each drawn seed."""
+    from . import rng
+
+    seed_ids = np.unique(seeds)
+    per_seed = []
+    for s in seed_ids:
+        sel = seeds == s
+        ids, inverse = np.unique(states[sel], return_inverse=True)
+        per_seed.append((np.bincount(inverse, weights=values[sel], minlength=len(ids)),
+                         np.bincount(inverse, minlength=len(ids)).astype(float)))
+    pick_seed = np.minimum((rng.uniform(0, np.arange(n_boot), 0, f"report/bootstrap2/{purpose}/seeds", len(seed_ids))
+                            * len(seed_ids)).astype(np.int64), len(seed_ids) - 1)
+    sums, counts = np.zeros(n_boot), np.zeros(n_boot)
+    for slot in range(len(seed_ids)):
+        u = rng.uniform(0, np.arange(n_boot), slot + 1, f"report/bootstrap2/{purpose}/states",
+                        max(len(c) for _, c in per_seed))
+        for j, (s_sums, s_counts) in enumerate(per_seed):
+            chosen = pick_seed[:, slot] == j
+            if not chosen.any():
+                continue
+            pick = np.minimum((u[chosen, : len(s_counts)] * len(s_counts)).astype(np.int64), len(s_counts) - 1)
+            sums[chosen] += s_sums[pick].sum(1)
+            counts[chosen] += s_counts[pick].sum(1)
+    return sums / counts
+
+
+def interval(values: np.ndarray, seeds: np.ndarray, states: np.ndarray, purpose: str) -> tuple[float, float]:
+    lo, hi = np.percentile(two_level_bootstrap(values, seeds, states, purpose), [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def _rule_order(df: pd.DataFrame) -> list[str]:
+    rules = df.drop_duplicates("decision_rule")[["decision_rule", "decision_depth"]]
+    rules = rules.assign(band=rules.decision_rule == "band").sort_values(["band", "decision_depth"],
+                                                                          ascending=[False, True])
+    return rules.decision_rule.tolist()
+
+
+def _rank(item):
+    method, kind = item
+    return (METHOD_ORDER.index(method) if method in METHOD_ORDER else 99, method,
+            KIND_ORDER.index(kind) if kind in KIND_ORDER else 9)
+
+
+def _open_digits(g: pd.DataFrame) -> str:
+    states = g.drop_duplicates("cluster")
+    if "route_at_decision" not in states.columns or states.route_at_decision.isna().all():
+        return "—"
+    return "/".join(f"{(states.route_at_decision.str[i] == '-').mean():.2f}" for i in range(3))
+
+
+def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
+    df = prepare(pairs)
+    lines = ["## Same-prefix source intervention (D3IL Avoiding)", "",
+             "Pairs of branches from one replayed prefix that differ only inside the intervention window, per "
+             "decision rule (`band`: first call in the pre-obstacle band; `depth>=y`: first call whose observed "
+             "y reaches y). Mean over pairs with a two-level bootstrap 95% interval (training seeds, then matched "
+             "states within a seed); paper values in brackets. *Episodes*: matched episodes; *States*: distinct "
+             "physical decision states (distinct observation histories); *Open L1/L2/L3*: share of states whose "
+             "route digit was still open at the decision. *Route-change split*: share of pairs whose routes "
+             "differ with both succeeding / exactly one failing / both failing. `same_handle_new_noise` holds "
+             "the handle and redraws only the source noise inside the window.", ""]
+    header = ["| Method | Intervention | Seeds | Episodes | States | Decision step (median) | Open L1/L2/L3 | Pairs "
+              "| Future sep. (m) | Route changed | Both success | Both-succ. route chg. | Route-change split "
+              "| Route changed per seed |", "|" + "---|" * 14]
+    for (backend, radius, preset), block in df.groupby(GROUP, sort=False):
+        for rule in _rule_order(block):
+            g_rule = block[block.decision_rule == rule]
+            lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`, "
+                      f"decision rule `{rule}`", "", *header]
+            for (method, kind), g in sorted(g_rule.groupby(["method", "intervention"]), key=lambda x: _rank(x[0])):
+                lines.append(_row(method, kind, g, f"{backend}/{preset}/{rule}"))
+            lines.append("")
+            lines += _contrasts(g_rule, f"{backend}/{preset}/{rule}")
+    if out is not None and df.decision_rule.str.startswith("depth").any():
+        figure = out / "intervention_depth.png"
+        depth_figure(df[df.decision_rule.str.startswith("depth")], figure)
+        lines += [f"![route change against decision depth]({figure.name})", ""]
+    return "\n".join(lines)
+
+
+def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:
+    paper = PAPER_INTERVENTION.get((method, kind)) if where.endswith("/band") else None
+    seeds, states = g.seed.to_numpy(), g.state_id.to_numpy()
+    cells = []
+    for j, metric in enumerate(METRICS):
+        v = g[metric].to_numpy(float)
+        lo, hi = interval(v, seeds, states, f"{where}/{method}/{kind}/{metric}")
+        ref = f" [{paper[j]:.3f}]" if paper else ""
+        cells.append(f"{v.mean():.3f} ({lo:.3f}–{hi:.3f}){ref}")
+    split = " / ".join(f"{g[c].mean():.3f}" for c in ("both_success_route_change", "one_fails_route_change",
+                                                       "both_fail_route_change"))
+    per_seed = ", ".join(f"{v:.3f}" for v in g.groupby("seed").route_changed.mean())
+    n_states = g.decision_state.nunique() if "decision_state" in g.columns and g.decision_state.notna().all() \
+        else g.cluster.nunique()
+    decision = g.drop_duplicates("cluster").decision_step.median()
+    return (f"| {LABELS.get(method, method)} | {kind} | {g.seed.nunique()} | {g.cluster.nunique()} | {n_states} | "
+            f"{decision:g} | {_open_digits(g)} | {len(g)} | " + " | ".join(cells) + f" | {split} | {per_seed} |")
+
+
+def _contrasts(g: pd.DataFrame, where: str) -> list[str]:
+    """How much more the handle changes routes than resampling noise does (difference of means, 95% interval)."""
+    def reps(method, kind, metric):
+        sel = g[(g.method == method) & (g.intervention == kind)]
+        if sel.empty:
+            return None
+        values = sel[metric].to_numpy(float)
+        return values.mean(), two_level_bootstrap(values, sel.seed.to_numpy(), sel.state_id.to_numpy(),
+                                                  f"{where}/{method}/{kind}/{metric}")
+
+    rows = []
+    contrasts = (("fm", "noise_resample", "SL-FM handle − FM noise resampling"),
+                 ("slfm", "same_handle_new_noise", "SL-FM handle − SL-FM within-handle noise"))
+    for other_method, other_kind, label in contrasts:
+        cells = []
+        for metric in ("route_changed", "both_success_route_change"):
+            a, b = reps("slfm", "change_handle", metric), reps(other_method, other_kind, metric)
+            if a is None or b is None:
+                break
+            # the two sets of replicates come from independent streams of resampling draws
+            lo, hi = np.percentile(a[1] - b[1], [2.5, 97.5])
+            verdict = "handle more" if lo > 0 else ("noise more" if hi < 0 else "no difference")
+            cells.append(f"{a[0] - b[0]:+.3f} ({lo:+.3f}–{hi:+.3f}, {verdict})")
+        if len(cells) == 2:
+            rows.append(f"| {label} | {cells[0]} | {cells[1]} |")
+    if not rows:
+        return []
+    return ["| Contrast | Route changed | Both-succ. route chg. |", "|---|---|---|", *rows, ""]
+
+
+def depth_figure(df: pd.DataFrame, target: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    curves = [("slfm", "change_handle", "SL-FM: change handle"), ("slfm", "same_handle_new_noise",
+              "SL-FM: same handle, new noise"), ("fm", "noise_resample", "FM: resample noise"),
+              ("z-field", "change_z", "z-field: change z")]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, metric, title in zip(axes, ("route_changed", "both_success_route_change"),
+                                 ("route changed", "both-success route change"), strict=True):
+        for method, kind, label in curves:
+            g = df[(df.method == method) & (df.intervention == kind)]
+            if g.empty:
+                continue
+            xs, ys, los, his = [], [], [], []
+            for depth, d in g.groupby("decision_depth"):
+                v = d[metric].to_numpy(float)
+                lo, hi = interval(v, d.seed.to_numpy(), d.state_id.to_numpy(), f"fig/{method}/{kind}/{metric}/{depth}")
+                xs.append(depth), ys.append(v.mean()), los.append(v.mean() - lo), his.append(hi - v.mean())
+            ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3, label=label)
+        ax.set_xlabel("decision depth: observed y (m)")
+        ax.set_title(title)
+        ax.set_ylim(0, 1)
+    axes[0].legend(fontsize=8)
+    save_figure(fig, target)
