@@ -221,6 +221,7 @@ def intervene(
                               chunk=chunk, seed=eval_seed, decision=decision, depths=depth_list,
                               min_prefix_calls=min_prefix_calls)
         tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
+        tag += "" if decision == "band" else f"-{decision}"  # one table per decision rule family
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
             target, timing = run_intervene(ck, cfg, out, tag + suffix, physics, progress=progress)
