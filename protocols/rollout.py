@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, fields
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -37,6 +38,32 @@ class Intervention:
     window: int
     handle: np.ndarray  # (n,) int, -1 = free
     noise_branch: np.ndarray  # (n,) int, 0 = shared stream
+
+
+class HandleSchedule(Protocol):
+    """A planner's choice of handles, asked at every policy call for the whole batch at once.
+
+    observations: (n, obs_history, obs_dim) raw observation histories of all n batch rows;
+    call_index: (n,) each row's policy-call counter; live: (n,) bool, the rows that make a
+    policy call now. Returns (n,) int handles (read at the live rows), -1 = sample freely.
+    """
+
+    def __call__(self, observations: np.ndarray, call_index: np.ndarray, live: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class OpenLoopSchedule:
+    """The simple case: handles[c, r] is the handle at policy call c of batch row r (-1 = free);
+    calls past the array's end sample freely."""
+
+    handles: np.ndarray  # (calls, rows) int
+
+    def __call__(self, observations, call_index, live):
+        inside = call_index < self.handles.shape[0]
+        out = np.full(len(call_index), -1, dtype=np.int64)
+        rows = np.flatnonzero(inside)
+        out[rows] = self.handles[call_index[rows], rows]
+        return out
 
 
 @dataclass
@@ -110,7 +137,7 @@ class Rollouts:
                             calls=np.zeros(n, dtype=np.int64), episode=np.asarray(episodes, dtype=np.int64))
 
     def policy_call(self, state: RolloutState, rows: np.ndarray, intervention: Intervention | None,
-                    calls_log: CallLog | None) -> None:
+                    calls_log: CallLog | None, schedule: HandleSchedule | None = None) -> None:
         t0 = time.perf_counter()
         policy, ck = self.ck.policy, self.ck
         ep, call = state.episode[rows], state.calls[rows]
@@ -125,6 +152,19 @@ class Rollouts:
                 sel = inside & (branch == b)
                 eps[sel] = rng.normal(self.seed, ep[sel], call[sel], f"{NOISE}/branch{b}", policy.act_dim)
             forced = torch.from_numpy(np.where(inside, intervention.handle[rows], -1).astype(np.int64))
+        if schedule is not None:
+            live = np.zeros(len(state.calls), dtype=bool)
+            live[rows] = True
+            chosen = np.asarray(schedule(state.history.copy(), state.calls.copy(), live), dtype=np.int64)
+            if chosen.shape != live.shape:
+                raise ValueError(f"a handle schedule must return one handle per batch row ({len(live)})")
+            chosen = chosen[rows]
+            if (chosen >= policy.n_handles).any() or (chosen < -1).any():
+                raise ValueError(f"a handle schedule must return handles in [-1, {policy.n_handles})")
+            if not policy.has_handles and (chosen >= 0).any():
+                raise ValueError("this policy has no handles to schedule")
+            chosen = torch.from_numpy(chosen)
+            forced = chosen if forced is None else torch.where(forced >= 0, forced, chosen)
         obs = ck.obs_norm.encode(state.history[rows].reshape(len(rows), -1))
         out = sample_rows(policy, torch.from_numpy(obs).float(), torch.from_numpy(u).float(),
                           torch.from_numpy(eps).float(), handle=forced)
@@ -144,8 +184,13 @@ class Rollouts:
 
     def run(self, state: RolloutState, intervention: Intervention | None = None,
             calls_log: CallLog | None = None, steps_log: StepLog | None = None,
-            stop_at_call: np.ndarray | None = None, on_step=None) -> RolloutState:
-        """Advance every live row until it is done (or, per row, about to make call `stop_at_call`)."""
+            stop_at_call: np.ndarray | None = None, on_step=None,
+            schedule: HandleSchedule | None = None) -> RolloutState:
+        """Advance every live row until it is done (or, per row, about to make call `stop_at_call`).
+
+        `schedule` (a planner) chooses the handle at every policy call of every row; an
+        intervention's forced handle, where one is active, takes precedence.
+        """
         self.env.restore(state.env)
         while True:
             live = self.env.live()
@@ -155,7 +200,7 @@ class Rollouts:
                 break
             need = np.flatnonzero(live & (state.chunk_pos >= self.execute_steps))
             if len(need):
-                self.policy_call(state, need, intervention, calls_log)
+                self.policy_call(state, need, intervention, calls_log, schedule)
             t0 = time.perf_counter()
             rows = np.flatnonzero(live)
             actions = np.zeros((len(live), 2))

@@ -180,6 +180,10 @@ def build_report(dirs: list[Path], out: Path) -> str:
         from .report_protocol import intervention_section
 
         sections.append(intervention_section(tables["avoiding_interventions"], out))
+    if "avoiding_control" in tables:
+        from .report_control import control_section
+
+        sections.append(control_section(tables["avoiding_control"]))
     text = "\n\n".join(s for s in sections if s).strip() + "\n"
     target = out / "report.md"
     tmp = atomic_path(target)

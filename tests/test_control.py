@@ -1,0 +1,126 @@
+"""Handle schedules as an input: the planner interface and route control (protocols/control.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from protocols.control import ALL_ROUTES, ControlConfig, control, parse_range, parse_targets, rollout_schedules
+from protocols.rollout import CallLog, OpenLoopSchedule, Rollouts
+from slfm_cli import checkpoint
+from slfm_cli.config import ConfigError, build
+from slfm_cli.train import train
+from tasks.avoiding import AvoidingEnv
+from tasks.avoiding_pointmass import PointMassPhysics
+from tasks.registry import get_task
+
+TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
+        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
+        "data": {"source": "scripted", "n_demos": 24}}
+
+
+@pytest.fixture(scope="module")
+def cks(tmp_path_factory):
+    root = tmp_path_factory.mktemp("control")
+    task = get_task("avoiding")
+    out = {}
+    for method in ("slfm", "fm"):
+        cfg = task.resolve(build("avoiding", method, 0, task.defaults(), overrides=TINY), None)
+        train(cfg, task.dataset(cfg, None), root / method, progress=False)
+        out[method] = checkpoint.load(root / method)
+    return out
+
+
+@pytest.fixture(scope="module")
+def physics():
+    physics = PointMassPhysics(nthread=2)
+    yield physics
+    physics.close()
+
+
+def run(ck, physics, episodes, schedule=None):
+    runner = Rollouts(ck, 0, AvoidingEnv(len(episodes), physics))
+    calls = CallLog()
+    state = runner.run(runner.initial(np.asarray(episodes)), calls_log=calls, schedule=schedule)
+    return state, calls.frame()
+
+
+def test_all_free_schedule_equals_free_deployment_bit_for_bit(cks, physics):
+    episodes = np.arange(6)
+    free, free_calls = run(cks["slfm"], physics, episodes)
+    planned, planned_calls = run(cks["slfm"], physics, episodes, OpenLoopSchedule(np.full((40, 6), -1)))
+    assert np.array_equal(free.env.physics, planned.env.physics) and np.array_equal(free.env.steps, planned.env.steps)
+    pd.testing.assert_frame_equal(free_calls, planned_calls)
+
+
+def test_schedule_sets_the_handle_and_twice_gives_identical_rollouts(cks, physics):
+    handles = np.tile(np.array([[0], [3], [1], [2]]), (10, 3))  # calls x rows
+    first, calls = run(cks["slfm"], physics, [4, 4, 9], OpenLoopSchedule(handles))
+    again, _ = run(cks["slfm"], physics, [4, 4, 9], OpenLoopSchedule(handles))
+    assert np.array_equal(first.env.physics, again.env.physics)
+    scheduled = calls[calls.call < 40]
+    assert (scheduled.handle.to_numpy() == handles[scheduled.call.to_numpy(), 0]).all()
+    # a closed-loop planner sees the live rows' observations every call
+    seen = []
+
+    def planner(observations, call_index, live):
+        seen.append((observations.shape, live.copy()))
+        return np.where(observations[:, -1, 3] > -0.2, 1, 2)
+
+    run(cks["slfm"], physics, [0, 1], planner)
+    assert seen and all(shape[0] == 2 and shape[2] == 4 for shape, _ in seen)
+
+
+def test_schedule_errors(cks, physics):
+    with pytest.raises(ValueError, match="handles in"):
+        run(cks["slfm"], physics, [0], OpenLoopSchedule(np.full((5, 1), 7)))
+    with pytest.raises(ValueError, match="no handles"):
+        run(cks["fm"], physics, [0], OpenLoopSchedule(np.zeros((5, 1), dtype=np.int64)))
+
+
+def test_exhaustive_control_chooses_on_fit_and_tests_on_held_out(cks, physics):
+    cfg = ControlConfig(targets=("012", "123"), every=5, slots=2, fit_episodes=(0, 3), test_episodes=(100, 104))
+    table = control(cks["slfm"], cfg, physics)
+    assert list(table.target) == ["012", "123"] and (table.schedule.str.len() == 2).all()
+    assert (table.fit_episodes == 3).all() and (table.test_episodes == 4).all()
+    # the chosen schedule is the one with the best fit success among all 16
+    outcomes = rollout_schedules(cks["slfm"], physics, 0, np.array([[a, b] for a in range(4) for b in range(4)]),
+                                 np.arange(3), 5)
+    for row in table.itertuples():
+        rate = ((outcomes.route == row.target) & outcomes.success).groupby(outcomes.schedule).mean()
+        assert row.fit_success == rate.max()
+    again = control(cks["slfm"], cfg, physics)
+    pd.testing.assert_frame_equal(table, again)
+
+
+def test_cem_runs_and_is_repeatable(cks, physics):
+    cfg = ControlConfig(targets=("012",), every=5, slots=2, search="cem", fit_episodes=(0, 2),
+                        test_episodes=(50, 52), population=4, elites=2, iterations=2)
+    table = control(cks["slfm"], cfg, physics)
+    pd.testing.assert_frame_equal(table, control(cks["slfm"], cfg, physics))
+    assert table.search.iloc[0] == "cem"
+
+
+def test_control_input_errors(cks, physics):
+    assert len(parse_targets("all")) == 24 == len(set(ALL_ROUTES))
+    for bad in ("013,9xx", "3aa", "", "0123"):
+        with pytest.raises(ConfigError, match="--targets"):
+            parse_targets(bad)
+    with pytest.raises(ConfigError, match="range"):
+        parse_range("5-2", "--fit-episodes")
+    with pytest.raises(ConfigError, match="no handles"):
+        control(cks["fm"], ControlConfig(targets=("012",)), physics)
+
+
+def test_control_report_counts_targets_reached_on_held_out_streams():
+    from slfm_cli.report_control import control_section
+
+    rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": list(ALL_ROUTES),
+                         "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": 1.0,
+                         "free_success": np.linspace(0.2, 0.0, 24), "backend": "d3il", "l3_radius": 0.025,
+                         "preset": "cpu"})
+    text = control_section(rows)
+    line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
+    # 22 of 24 reached; the two failures are the least frequent free routes, so breadth 10 and 15 are full
+    assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line
