@@ -248,55 +248,186 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
     return pd.DataFrame(out)
 
 
+LOCK_FILE = ".lock"  # inside the parts folder; flock-ed by the run writing it
+ARGS_FILE = "args.json"
+_PART = re.compile(r"states\.parquet|part-\d{4}\.parquet")
+
+
+def _run_id(args: dict) -> str:
+    """The identity of a run's arguments: a hash of their canonical JSON, stored in every part."""
+    return hashlib.sha256(json.dumps(args, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def _lock_parts(parts: Path) -> int:
+    """Create `parts` if missing and take an exclusive flock on its lock file; the locked descriptor.
+
+    Another live run holding it is a one-line ConfigError. The kernel drops a flock when its
+    process dies, so the lock file a killed run leaves behind never blocks the next run.
+    """
+    import errno
+    import fcntl
+    import os
+
+    for _ in range(100):
+        parts.mkdir(parents=True, exist_ok=True)
+        lock = parts / LOCK_FILE
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() if exc.errno in (
+                errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES) else None
+            os.close(fd)
+            if holder is None:
+                raise ConfigError(f"cannot lock {lock}: {exc.strerror}") from None
+            pid = f" (pid {holder})" if holder.isdigit() else ""
+            raise ConfigError(f"another slfm intervene is writing {parts}{pid}; wait for it or use another --out"
+                              ) from None
+        except BaseException:
+            os.close(fd)
+            raise
+        # a finished run moves its folder aside; if that happened between open and flock, the
+        # lock taken is on the moved folder's file: take the one now at `parts` instead
+        try:
+            here = os.stat(lock)
+            current = (here.st_dev, here.st_ino) == (os.fstat(fd).st_dev, os.fstat(fd).st_ino)
+        except FileNotFoundError:
+            current = False
+        if current:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            return fd
+        os.close(fd)
+    raise ConfigError(f"cannot lock {parts}: it keeps being replaced")
+
+
+def _discard_parts(parts: Path) -> None:
+    """Remove the parts folder without any instant at which `parts` holds parts but no args.json:
+    one atomic rename to a unique trash name first (what a kill leaves is trash, which no run
+    reads and the next run deletes), then the delete."""
+    import os
+    import uuid
+
+    trash = parts.with_name(f"{parts.name}.trash-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    os.rename(parts, trash)
+    shutil.rmtree(trash, ignore_errors=True)
+
+
+def _write_args(path: Path, args: dict) -> None:
+    import os
+    import tempfile
+
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        os.chmod(tmp, 0o644)  # as the tables: readable by others sharing the results folder
+        with os.fdopen(fd, "w") as fh:
+            fh.write(json.dumps(args, sort_keys=True))
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def _check_parts(parts: Path, args: dict, run_id: str) -> None:
+    """Refuse a parts folder that is not this run's: args.json of other arguments, an unreadable
+    args.json, or any part whose stored run identity is missing or another one."""
+    import pyarrow.parquet as pq
+
+    args_file = parts / ARGS_FILE
+    fix = "remove it or use another --out"
+    if args_file.exists():
+        try:
+            stored = json.loads(args_file.read_text())
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+            stored = None
+        if not isinstance(stored, dict):
+            raise ConfigError(f"{parts} holds an empty or corrupt {ARGS_FILE}, so its parts cannot be matched "
+                              f"to these arguments; {fix}")
+        if stored != json.loads(json.dumps(args)):
+            raise ConfigError(f"{parts} holds parts of a run with other arguments; {fix}")
+    for path in sorted(parts.iterdir()):
+        if not _PART.fullmatch(path.name):
+            continue
+        try:
+            meta = json.loads((pq.read_schema(path).metadata or {})[b"slfm"])
+            found = meta.get("run_id") if isinstance(meta, dict) else None
+        except Exception:  # noqa: BLE001 - an unreadable part is not this run's part
+            found = None
+        if found is None:
+            raise ConfigError(f"{parts} holds {path.name} without a run identity (unreadable, or written by an "
+                              f"older slfm), so it may be a part of a run with other arguments; {fix}")
+        if found != run_id:
+            raise ConfigError(f"{parts} holds parts of a run with other arguments ({path.name}); {fix}")
+
+
+def _read_part(path: Path, run_id: str) -> pd.DataFrame:
+    df, meta = read_table(path)
+    if meta.get("run_id") != run_id:
+        raise ConfigError(f"{path} is a part of a run with other arguments; remove {path.parent} or use another --out")
+    return df
+
+
 def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, physics, progress: bool = True
               ) -> tuple[Path, dict]:
     """Run the protocol on a backend's physics with resumable parts under out_dir; returns the final
-    table's path and timing."""
+    table's path and timing.
+
+    The parts folder `out_dir/.intervene-TAG/` is locked while a run writes it (a second run on it
+    is refused); every part carries the run identity (a hash of the arguments) in its metadata and
+    is reused only by a run of the same identity.
+    """
+    import glob
+    import os
     import time
 
     t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
     parts = out_dir / f".intervene-{tag}"
-    parts.mkdir(parents=True, exist_ok=True)
     args = {"intervene": cfg.to_dict(), "checkpoint_config": ck.cfg.to_dict(), "epoch": ck.epoch,
             "backend": physics.name, "l3_radius": physics.l3_radius}
-    args_file = parts / "args.json"
-    if args_file.exists():
-        if json.loads(args_file.read_text()) != json.loads(json.dumps(args)):
-            raise ConfigError(f"{parts} holds parts of a run with other arguments; remove it or use another --out")
-    else:
-        args_file.write_text(json.dumps(args, sort_keys=True))
-    timing: dict = {}
-    states_file = parts / "states.parquet"
-    if states_file.exists():
-        states = read_table(states_file)[0]
-    else:
-        states = find_matched_states(ck, cfg, physics, timing)
-        write_table(states, states_file, "intervene_states", ck.cfg.to_dict())
-    if len(states) == 0:
-        raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
-    missing = [label for label, _ in cfg.rules() if label not in set(states.decision_rule)]
-    if missing:
-        timing["rules_without_states"] = missing  # reported as 0 rows, with a warning, by the CLI
-    chunks = [states.iloc[i:i + cfg.chunk] for i in range(0, len(states), cfg.chunk)]
-    from rich.progress import Progress
+    run_id = _run_id(args)
+    identity = {"run_id": run_id}
+    lock = _lock_parts(parts)
+    try:
+        for trash in glob.glob(os.path.join(glob.escape(str(out_dir)), glob.escape(parts.name) + ".trash-*")):
+            shutil.rmtree(trash, ignore_errors=True)  # what a run killed while removing its parts left
+        _check_parts(parts, args, run_id)
+        if not (parts / ARGS_FILE).exists():
+            _write_args(parts / ARGS_FILE, args)
+        timing: dict = {}
+        states_file = parts / "states.parquet"
+        if states_file.exists():
+            states = _read_part(states_file, run_id)
+        else:
+            states = find_matched_states(ck, cfg, physics, timing)
+            write_table(states, states_file, "intervene_states", ck.cfg.to_dict(), identity)
+        if len(states) == 0:
+            _discard_parts(parts)  # nothing to resume: a rerun with other arguments must not be refused
+            raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
+        missing = [label for label, _ in cfg.rules() if label not in set(states.decision_rule)]
+        if missing:
+            timing["rules_without_states"] = missing  # reported as 0 rows, with a warning, by the CLI
+        chunks = [states.iloc[i:i + cfg.chunk] for i in range(0, len(states), cfg.chunk)]
+        from rich.progress import Progress
 
-    with Progress(disable=not progress) as bar:
-        task = bar.add_task("matched states", total=len(states))
-        for i, chunk in enumerate(chunks):
-            part = parts / f"part-{i:04d}.parquet"
-            if not part.exists():
-                write_table(run_chunk(ck, cfg, chunk, physics, timing), part, "intervene_part",
-                            ck.cfg.to_dict())
-            bar.update(task, advance=len(chunk))
-    table = pd.concat([read_table(parts / f"part-{i:04d}.parquet")[0] for i in range(len(chunks))],
-                      ignore_index=True)
-    table.insert(0, "l3_radius", physics.l3_radius)
-    table.insert(0, "backend", physics.name)
-    table.insert(0, "seed", ck.cfg.seed)
-    table.insert(0, "method", ck.cfg.method)
-    timing["total_s"] = time.perf_counter() - t0
-    target = out_dir / f"avoiding_interventions-{tag}.parquet"
-    write_table(table, target, "avoiding_interventions", ck.cfg.to_dict(), {"intervene": cfg.to_dict(),
-                                                                            "timing": timing})
-    shutil.rmtree(parts)
+        with Progress(disable=not progress) as bar:
+            task = bar.add_task("matched states", total=len(states))
+            for i, chunk in enumerate(chunks):
+                part = parts / f"part-{i:04d}.parquet"
+                if not part.exists():
+                    write_table(run_chunk(ck, cfg, chunk, physics, timing), part, "intervene_part",
+                                ck.cfg.to_dict(), identity)
+                bar.update(task, advance=len(chunk))
+        table = pd.concat([_read_part(parts / f"part-{i:04d}.parquet", run_id) for i in range(len(chunks))],
+                          ignore_index=True)
+        table.insert(0, "l3_radius", physics.l3_radius)
+        table.insert(0, "backend", physics.name)
+        table.insert(0, "seed", ck.cfg.seed)
+        table.insert(0, "method", ck.cfg.method)
+        timing["total_s"] = time.perf_counter() - t0
+        target = out_dir / f"avoiding_interventions-{tag}.parquet"
+        write_table(table, target, "avoiding_interventions", ck.cfg.to_dict(), {"intervene": cfg.to_dict(),
+                                                                                "timing": timing})
+        _discard_parts(parts)
+    finally:
+        os.close(lock)
     return target, timing

@@ -143,13 +143,95 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
+MAX_DIM = 4096  # obs_dim / act_dim bound of a checkpoint's metadata (Avoiding: 12 and 8)
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _int_field(meta: dict, key: str, low: int, high: int) -> str | None:
+    value = meta[key]
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        return f"{key} is {value!r}, not an integer in [{low}, {high}]"
+    return None
+
+
+def _norm_problem(d, key: str, dim: int) -> str | None:
+    if not isinstance(d, dict) or not isinstance(d.get("mean"), list) or not isinstance(d.get("std"), list):
+        return f"{key} is not a dict of 'mean' and 'std' lists"
+    for part in ("mean", "std"):
+        values = d[part]
+        if len(values) != dim:
+            return f"{key}.{part} has {len(values)} values for {dim} dimensions"
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) for v in values):
+            return f"{key}.{part} holds a value that is not a finite number"
+    if not all(v > 0 for v in d["std"]):
+        return f"{key}.std holds a value that is not > 0"
+    return None
+
+
+def _meta_problem(meta) -> str | None:
+    """Why a checkpoint's decoded metadata is not of the structure `save` writes, or None."""
+    if not isinstance(meta, dict):
+        return f"a {type(meta).__name__}, not a dict"
+    missing = [k for k in ("config", "task", "method", "epoch", "obs_norm", "act_norm", "obs_dim", "act_dim")
+               if k not in meta]
+    if missing:
+        return f"no {', '.join(repr(k) for k in missing)} entry"
+    if not isinstance(meta["config"], dict):
+        return f"config is a {type(meta['config']).__name__}, not a dict"
+    for key in ("task", "method"):
+        if not isinstance(meta[key], str):
+            return f"{key} is {meta[key]!r}, not a string"
+    for key, low, high in (("epoch", 0, 10**12), ("obs_dim", 1, MAX_DIM), ("act_dim", 1, MAX_DIM)):
+        problem = _int_field(meta, key, low, high)
+        if problem:
+            return problem
+    return (_norm_problem(meta["obs_norm"], "obs_norm", meta["obs_dim"])
+            or _norm_problem(meta["act_norm"], "act_norm", meta["act_dim"]))
+
+
+def _shapes_problem(cfg: RunConfig, meta: dict, tensors: dict) -> str | None:
+    """How the file's tensors differ from those the config's policy holds, or None.
+
+    The policy is built on torch's meta device (shapes only, no memory), so metadata that claims
+    a size the file's weights do not have is refused before anything of that size is allocated.
+    """
+    with torch.device("meta"):
+        expected = {k: tuple(v.shape) for k, v in build_policy(cfg, meta["obs_dim"], meta["act_dim"])
+                    .state_dict().items()}
+    got = {k: tuple(v.shape) for k, v in tensors.items()}
+    missing, unexpected = sorted(expected.keys() - got.keys()), sorted(got.keys() - expected.keys())
+    if missing:
+        return f"missing tensor {missing[0]}" + (f" and {len(missing) - 1} more" if len(missing) > 1 else "")
+    if unexpected:
+        return f"unexpected tensor {unexpected[0]}" + (f" and {len(unexpected) - 1} more" if len(unexpected) > 1
+                                                     else "")
+    for k in sorted(expected):
+        if expected[k] != got[k]:
+            return f"tensor {k} has shape {list(got[k])}, the config needs {list(expected[k])}"
+    return None
+
+
 def load(path: Path, expect_task: str | None = None) -> Checkpoint:
+    """The checkpoint at path (a run folder or its model file).
+
+    Anything that is not an slfm checkpoint of the structure `save` writes (truncated, foreign,
+    metadata of another shape or with impossible values, weights that do not fit the config) is
+    a one-line CheckpointError, raised before the policy is built.
+    """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
+
+    from .config import ConfigError
 
     file = model_path(Path(path))
     if not file.exists():
         raise CheckpointError(f"checkpoint not found: {file}")
+    if not file.is_file():
+        raise CheckpointError(f"checkpoint {file} is not a regular file")
     try:
         from safetensors import safe_open
 
@@ -162,16 +244,31 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
         raise CheckpointError(f"{file} is not an slfm checkpoint (no slfm metadata)")
     try:
         meta = json.loads(raw)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, RecursionError):
         raise CheckpointError(f"{file} has corrupt slfm metadata") from None
+    problem = _meta_problem(meta)
+    if problem:
+        raise CheckpointError(f"{file} has corrupt slfm metadata ({problem})")
+    try:
+        cfg = from_dict(meta["config"])
+    except (ConfigError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise CheckpointError(f"{file} has an invalid config in its metadata ({_first_line(exc)})") from None
+    if (cfg.task, cfg.method) != (meta["task"], meta["method"]):
+        raise CheckpointError(f"{file} has corrupt slfm metadata (task/method {meta['task']}/{meta['method']} "
+                              f"differ from its config's {cfg.task}/{cfg.method})")
     if expect_task is not None and meta["task"] != expect_task:
         raise CheckpointError(f"checkpoint {file} was trained on task '{meta['task']}', not '{expect_task}'")
-    cfg = from_dict(meta["config"])
-    policy = build_policy(cfg, meta["obs_dim"], meta["act_dim"])
     try:
+        problem = _shapes_problem(cfg, meta, tensors)
+    except (RuntimeError, ValueError, TypeError) as exc:
+        problem = _first_line(exc)
+    if problem:
+        raise CheckpointError(f"checkpoint {file} does not match its config: {problem}")
+    try:
+        policy = build_policy(cfg, meta["obs_dim"], meta["act_dim"])
         policy.load_state_dict(tensors)
-    except RuntimeError as exc:
-        raise CheckpointError(f"checkpoint {file} does not match its config: {exc}".splitlines()[0]) from None
+    except (RuntimeError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"checkpoint {file} does not match its config: {_first_line(exc)}") from None
     policy.eval()
     return Checkpoint(cfg=cfg, policy=policy, obs_norm=_norm_from_json(meta["obs_norm"]),
                       act_norm=_norm_from_json(meta["act_norm"]), epoch=int(meta["epoch"]), meta=meta)

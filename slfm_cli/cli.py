@@ -17,6 +17,43 @@ def _fail(message: str) -> None:
     raise typer.Exit(code=1)
 
 
+MAX_EPISODES = 100_000  # deploy --episodes: all rollouts run as one batch
+MAX_SAMPLES = 100_000  # deploy --samples (crossing), per handle and state
+
+
+def _path_text(value):
+    """Typer parser of output-folder options: the text as given, so `--out ""` is told apart from `.`."""
+    return value
+
+
+def _output_dir(value, option: str) -> Path:
+    """The output folder named by `option`, checked before any work: created when missing, then
+    tested for writability (a temporary file is made and removed in it). An empty path, a file,
+    a path below a file or a folder that cannot be written is one error line naming it."""
+    import os
+    import tempfile
+
+    if value is None or str(value) == "":
+        _fail(f"{option} needs a folder, got an empty path")
+    path = Path(value)
+    if path.exists() and not path.is_dir():
+        _fail(f"{option} {path} is not a folder (a file is in the way)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        _fail(f"{option} {path}: cannot create the folder ({exc.strerror or type(exc).__name__})")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".slfm-write-check-", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        _fail(f"{option} {path} is not writable ({exc.strerror or type(exc).__name__})")
+    return path
+
+
+OutOpt = {"parser": _path_text}
+
+
 def _known_errors() -> tuple[type[Exception], ...]:
     from slfm_cli.checkpoint import CheckpointError
     from slfm_cli.config import ConfigError
@@ -76,11 +113,15 @@ def _avoiding_physics(cfg, backend: str | None, l3_radius: float | None, allow_b
 
 @app.command()
 def train(
-    task: Annotated[str, typer.Option(help="Task name: crossing | avoiding.")] = "crossing",
-    method: Annotated[str, typer.Option(help="slfm | slfm-nolift | fm.")] = "slfm",
-    seed: Annotated[int, typer.Option(help="Training seed (weights, batches, noise).")] = 0,
-    out: Annotated[Path, typer.Option(help="Run folder for checkpoints and logs.")] = Path("runs/run"),
-    config: Annotated[Path | None, typer.Option(help="TOML file with config overrides.")] = None,
+    task: Annotated[str | None, typer.Option(help="Task name: crossing | avoiding (default crossing).")] = None,
+    method: Annotated[str | None, typer.Option(
+        help="slfm | slfm-nolift | fm | cpd | mm-fm | modal-coupling | z-field (default slfm).")] = None,
+    seed: Annotated[int | None, typer.Option(
+        help="Training seed (weights, batches, noise), 0 to 2**63-1 (default 0).")] = None,
+    out: Annotated[Path, typer.Option(help="Run folder for checkpoints and logs.", **OutOpt)] = Path("runs/run"),
+    config: Annotated[Path | None, typer.Option(
+        help="TOML file with config overrides; --task/--method/--seed, when given, beat its task/method/seed.")
+                      ] = None,
     preset: Annotated[str | None, typer.Option(help="paper | cpu.")] = None,
     device: Annotated[str | None, typer.Option(help="cpu | cuda.")] = None,
     epochs: Annotated[int | None, typer.Option(help="Override train.epochs.")] = None,
@@ -95,14 +136,24 @@ def train(
         from slfm_cli.train import train as run_train
         from tasks.registry import get_task
 
-        t = get_task(task)
+        toml = config_mod.load_toml(config) if config else None
+        # explicit options are the top layer (above the TOML); the task object that supplies the
+        # defaults and the data is the one the final config names
+        given = {k: v for k, v in (("task", task), ("method", method), ("seed", seed)) if v is not None}
+        task_name = given.get("task", (toml or {}).get("task", "crossing"))
+        if not isinstance(task_name, str):
+            raise config_mod.ConfigError(f"config key 'task' must be of type str, got {task_name!r}")
+        t = get_task(task_name)
         overrides = _parse_sets(set_)
         if device is not None:
             overrides.setdefault("train", {})["device"] = device
         if epochs is not None:
             overrides.setdefault("train", {})["epochs"] = epochs
-        toml = config_mod.load_toml(config) if config else None
-        cfg = t.resolve(config_mod.build(task, method, seed, t.defaults(), preset, toml, overrides), data)
+        overrides.update(given)
+        cfg = t.resolve(config_mod.build(task_name, "slfm", 0, t.defaults(), preset, toml, overrides), data)
+        if cfg.task != t.name:
+            raise config_mod.ConfigError(f"the config names task '{cfg.task}' but trains '{t.name}'")
+        out = _output_dir(out, "--out")
         model_file = out / "model.safetensors"
         if model_file.exists() and not resume:
             _fail(f"{out} already holds a checkpoint; pass --resume to continue it or choose another --out")
@@ -117,10 +168,11 @@ def train(
 @app.command()
 def deploy(
     checkpoint: Annotated[Path, typer.Option(help="Checkpoint file or run folder.")],
-    out: Annotated[Path, typer.Option(help="Folder for the result tables.")],
-    samples: Annotated[int, typer.Option(help="crossing: samples per handle and state.")] = 2000,
-    paths: Annotated[int, typer.Option(help="crossing: integration paths kept per handle.")] = 48,
-    episodes: Annotated[int, typer.Option(help="avoiding: rollouts.")] = 480,
+    out: Annotated[Path, typer.Option(help="Folder for the result tables.", **OutOpt)],
+    samples: Annotated[int, typer.Option(help=f"crossing: samples per handle and state (1 to {MAX_SAMPLES}).")
+                       ] = 2000,
+    paths: Annotated[int, typer.Option(help="crossing: integration paths kept per handle (>= 0).")] = 48,
+    episodes: Annotated[int, typer.Option(help=f"avoiding: rollouts (1 to {MAX_EPISODES}).")] = 480,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
     trajectories: Annotated[bool, typer.Option(help="avoiding: also write per-step positions.")] = True,
@@ -133,10 +185,17 @@ def deploy(
     """Free deployment of a trained policy; writes per-sample / per-episode Parquet tables."""
     try:
         from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.config import ConfigError, check_seed
         from slfm_cli.tables import write_table
 
-        if samples < 1 or episodes < 1:
-            _fail("--samples and --episodes must be >= 1")
+        if not 1 <= samples <= MAX_SAMPLES:
+            raise ConfigError(f"--samples must lie in [1, {MAX_SAMPLES}], got {samples}")
+        if paths < 0:
+            raise ConfigError(f"--paths must be >= 0, got {paths}")
+        if not 1 <= episodes <= MAX_EPISODES:
+            raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
+        if seed is not None:
+            check_seed(seed, "--seed")
         ck = ck_mod.load(checkpoint, expect_task=task)
         cfg = ck.cfg
         eval_seed = cfg.seed if seed is None else seed
@@ -145,6 +204,7 @@ def deploy(
         if cfg.task == "crossing":
             from protocols.crossing_eval import sample_crossing
 
+            out = _output_dir(out, "--out")
             table, path_table = sample_crossing(ck, eval_seed, samples, min(paths, samples))
             write_table(table, out / f"crossing_samples-{tag}.parquet", "crossing_samples", cfg.to_dict(), extra)
             write_table(path_table, out / f"crossing_paths-{tag}.parquet", "crossing_paths", cfg.to_dict(), extra)
@@ -155,6 +215,7 @@ def deploy(
             physics, suffix = _avoiding_physics(cfg, backend, l3_radius, allow_backend_change, data)
             tag += suffix
             try:
+                out = _output_dir(out, "--out")
                 episodes_df, steps_df, timing = deploy_avoiding(ck, eval_seed, episodes, physics, progress=progress,
                                                                 keep_trajectories=trajectories)
             finally:
@@ -162,9 +223,17 @@ def deploy(
             extra.update(timing=timing, backend=physics.name, l3_radius=physics.l3_radius)
             write_table(episodes_df, out / f"avoiding_episodes-{tag}.parquet", "avoiding_episodes",
                         cfg.to_dict(), extra)
+            steps_file = out / f"avoiding_steps-{tag}.parquet"
             if trajectories:
-                write_table(steps_df, out / f"avoiding_steps-{tag}.parquet", "avoiding_steps",
-                            cfg.to_dict(), extra)
+                write_table(steps_df, steps_file, "avoiding_steps", cfg.to_dict(), extra)
+            elif steps_file.exists() or steps_file.is_symlink():
+                # an older deployment's per-step table of this tag would pair its rollouts with these
+                try:
+                    steps_file.unlink()
+                except OSError as exc:
+                    _fail(f"cannot remove {steps_file}, an older deployment's per-step table of this tag "
+                          f"({exc.strerror or type(exc).__name__}); remove it by hand")
+                typer.echo(f"removed {steps_file.name}: it held an older deployment's rollouts")
             typer.echo(f"{episodes} episodes: success {episodes_df.success.mean():.3f}; "
                        f"{timing['total_s']:.1f} s -> {out}")
     except _known_errors() as exc:
@@ -174,7 +243,7 @@ def deploy(
 @app.command()
 def intervene(
     checkpoint: Annotated[Path, typer.Option(help="Avoiding checkpoint file or run folder.")],
-    out: Annotated[Path, typer.Option(help="Folder for the per-pair table.")],
+    out: Annotated[Path, typer.Option(help="Folder for the per-pair table.", **OutOpt)],
     pairs: Annotated[str, typer.Option(help="'all' (every unordered pair) or a list like 0-1,2-3.")] = "all",
     window: Annotated[int, typer.Option(help="Policy calls the intervention lasts.")] = 5,
     states: Annotated[int, typer.Option(help="Matched decision states.")] = 64,
@@ -197,7 +266,7 @@ def intervene(
     """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
     try:
         from slfm_cli import checkpoint as ck_mod
-        from slfm_cli.config import ConfigError
+        from slfm_cli.config import ConfigError, check_seed
         from tasks.avoiding import MAX_STEPS
 
         if not 1 <= window <= MAX_STEPS:
@@ -208,6 +277,8 @@ def intervene(
             raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
         if not 0.0 <= entropy_threshold <= 1.0:
             raise ConfigError("--entropy-threshold must lie in [0, 1]")
+        if seed is not None:
+            check_seed(seed, "--seed")
         from protocols.intervene import parse_depths
 
         depth_list = parse_depths(depths, decision)
@@ -224,6 +295,7 @@ def intervene(
         tag += "" if decision == "band" else f"-{decision}"  # one table per decision rule family
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
+            out = _output_dir(out, "--out")
             target, timing = run_intervene(ck, cfg, out, tag + suffix, physics, progress=progress)
         finally:
             physics.close()
@@ -236,7 +308,7 @@ def intervene(
 
 @app.command()
 def replay(
-    out: Annotated[Path, typer.Option(help="Folder for the replay tables.")],
+    out: Annotated[Path, typer.Option(help="Folder for the replay tables.", **OutOpt)],
     task: Annotated[str, typer.Option(help="Task: avoiding.")] = "avoiding",
     setpoints: Annotated[Path | None, typer.Option(
         help="Parquet of absolute commanded positions: columns episode, step, des_x, des_y.")] = None,
@@ -275,6 +347,7 @@ def replay(
             else:
                 episodes, sequences = setpoints_from_table(read_setpoints(setpoints))
                 names, source = [str(e) for e in episodes], setpoints.stem
+            out = _output_dir(out, "--out")
             steps_df, episodes_df = run_replay(physics, sequences)
         finally:
             physics.close()
@@ -290,9 +363,76 @@ def replay(
 
 
 @app.command()
+def control(
+    checkpoint: Annotated[Path, typer.Option(help="Avoiding run folder or model.safetensors (frozen policy).")],
+    out: Annotated[Path, typer.Option(help="Folder for avoiding_control-METHOD-sSEED.parquet.", **OutOpt)],
+    targets: Annotated[str, typer.Option(help="'all' (24 routes) or a list like 012,101.")] = "all",
+    every: Annotated[int, typer.Option(help="Policy calls per handle slot.")] = 5,
+    slots: Annotated[int, typer.Option(help="Handle slots from the start (free sampling after them).")] = 4,
+    search: Annotated[str | None, typer.Option(
+        help="exhaustive | cem (default exhaustive; methods without handles take none: free baseline only).")
+                      ] = None,
+    fit_episodes: Annotated[str, typer.Option(help="Stream episodes the schedules are chosen on, A-B.")] = "0-15",
+    test_episodes: Annotated[str, typer.Option(help="Held-out stream episodes, C-D (at least 32).")] = "1000-1031",
+    population: Annotated[int, typer.Option(help="cem: schedules per target and iteration.")] = 32,
+    elites: Annotated[int, typer.Option(help="cem: elites per iteration.")] = 6,
+    iterations: Annotated[int, typer.Option(help="cem: iterations.")] = 4,
+    seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
+    backend: BackendOpt = None,
+    l3_radius: L3RadiusOpt = None,
+    allow_backend_change: AllowChangeOpt = False,
+    data: DataOpt = None,
+) -> None:
+    """Route control: choose a handle schedule per target route on fit streams, evaluate on held-out ones."""
+    try:
+        from protocols.control import SEARCHES, ControlConfig, free_baseline, parse_range, parse_targets
+        from protocols.control import control as run_control
+        from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.config import ConfigError, check_seed
+        from slfm_cli.tables import write_table
+
+        if not 1 <= every <= 250 or not 1 <= slots <= 50:
+            raise ConfigError("--every must lie in [1, 250] and --slots in [1, 50]")
+        if search is not None and search not in SEARCHES:
+            raise ConfigError(f"--search must be one of {', '.join(SEARCHES)}, got '{search}'")
+        if not (1 <= elites <= population <= 4096 and 1 <= iterations <= 100):
+            raise ConfigError("need 1 <= --elites <= --population <= 4096 and 1 <= --iterations <= 100")
+        fit, test = parse_range(fit_episodes, "--fit-episodes"), parse_range(test_episodes, "--test-episodes")
+        if fit[0] < test[1] and test[0] < fit[1]:
+            raise ConfigError(f"--fit-episodes {fit_episodes} and --test-episodes {test_episodes} overlap: the "
+                              "test streams must be held out")
+        route_list = parse_targets(targets)
+        ck = ck_mod.load(checkpoint, expect_task="avoiding")
+        if search is not None and not ck.policy.has_handles:
+            raise ConfigError(f"method '{ck.cfg.method}' has no handles: --search does not apply (omit it for the "
+                              "free-sampling baseline)")
+        eval_seed = ck.cfg.seed if seed is None else check_seed(seed, "--seed")
+        cfg = ControlConfig(targets=route_list, every=every, slots=slots, search=search or "exhaustive",
+                            fit_episodes=fit, test_episodes=test, population=population, elites=elites,
+                            iterations=iterations, seed=eval_seed)
+        physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
+        try:
+            out = _output_dir(out, "--out")
+            table = run_control(ck, cfg, physics) if ck.policy.has_handles else free_baseline(ck, cfg, physics)
+        finally:
+            physics.close()
+        table.insert(0, "l3_radius", physics.l3_radius)
+        table.insert(0, "backend", physics.name)
+        table.insert(0, "seed", ck.cfg.seed)
+        table.insert(0, "method", ck.cfg.method)
+        tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}") + suffix
+        target = write_table(table, out / f"avoiding_control-{tag}.parquet", "avoiding_control", ck.cfg.to_dict(),
+                             {"control": cfg.to_dict(), "checkpoint": str(checkpoint)})
+    except _known_errors() as exc:
+        _fail(str(exc))
+    reached = (table.test_success >= 0.5).sum() if "test_success" in table else 0
+    typer.echo(f"{len(table)} targets: {reached} reached on held-out streams (test success >= 0.5) -> {target}")
+
+
+@app.command()
 def sweep(
-    runs: Annotated[Path, typer.Option(help="Folder for the run folders (METHOD-sSEED).")],
-    results: Annotated[Path, typer.Option(help="Folder for the result tables (and report.md).")],
+    runs: Annotated[Path, typer.Option(help="Folder for the run folders (METHOD-sSEED).", **OutOpt)],
+    results: Annotated[Path, typer.Option(help="Folder for the result tables (and report.md).", **OutOpt)],
     task: Annotated[str, typer.Option(help="crossing | avoiding.")] = "avoiding",
     methods: Annotated[str, typer.Option(help="Comma-separated methods, or 'all'.")] = "slfm,fm",
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0,1,2",
@@ -313,7 +453,7 @@ def sweep(
 ) -> None:
     """Train + deploy (+ intervene) every method x seed; reruns resume (finished steps are skipped)."""
     try:
-        from slfm_cli.config import METHODS, ConfigError
+        from slfm_cli.config import METHODS, ConfigError, check_seed
         from slfm_cli.sweep import SweepJob
         from slfm_cli.sweep import sweep as run_sweep
 
@@ -333,7 +473,14 @@ def sweep(
         if workers < 1 or threads < 1 or episodes < 1 or intervene_states < 0:
             raise ConfigError("--workers, --threads and --episodes must be >= 1, --intervene-states >= 0")
         seed_list, with_steps = ints(seeds, "--seeds"), set(ints(trajectory_seeds, "--trajectory-seeds"))
+        for s in seed_list:
+            check_seed(s, "--seeds")
+        if episodes > MAX_EPISODES:
+            raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
+        if workers > 1024 or threads > 1024:  # a process pool starts its workers up front
+            raise ConfigError("--workers and --threads must lie in [1, 1024]")
         _parse_sets(set_)  # refuse a malformed item before any job starts
+        runs, results = _output_dir(runs, "--runs"), _output_dir(results, "--results")
         jobs = [SweepJob(task, m, s, runs, results, preset, tuple(set_), episodes, s in with_steps,
                          intervene_states if m in protocol else 0, threads, data)
                 for m in names for s in seed_list]
@@ -352,13 +499,20 @@ def sweep(
 @app.command()
 def report(
     dirs: Annotated[list[Path], typer.Argument(help="Folders holding result tables.")],
-    out: Annotated[Path | None, typer.Option(help="Where report.md and figures go; default the first folder.")] = None,
+    out: Annotated[Path | None, typer.Option(help="Where report.md and figures go; default the first folder.",
+                                             **OutOpt)] = None,
 ) -> None:
     """Aggregate stored result tables into the paper's tables (Markdown) and figures."""
     try:
         from slfm_cli.report import build_report
 
-        text = build_report(dirs, out or dirs[0])
+        if out is not None:
+            target = _output_dir(out, "--out")
+        elif dirs[0].is_dir():  # a missing folder is named by build_report
+            target = _output_dir(dirs[0], "report folder")
+        else:
+            target = dirs[0]
+        text = build_report(dirs, target)
     except _known_errors() as exc:
         _fail(str(exc))
     typer.echo(text)

@@ -1,13 +1,15 @@
 """Frozen run configuration, built from CLI options, a TOML file and a preset.
 
 Precedence (lowest first): dataclass defaults (the paper's appendix), the task's
-defaults, the preset, the TOML file, then explicit CLI options.
+defaults, the preset, the TOML file, then explicit CLI options (`--set`, and `--task`,
+`--method`, `--seed` when given: they beat a TOML file's top-level `task`/`method`/`seed`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,6 +21,27 @@ METHODS = ("slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling", "z-fie
 BACKENDS = ("d3il", "pointmass")
 L3_RADII = (0.025, 0.03)  # D3IL's released level-3 obstacle radius; the one the recordings fit
 ESTIMATORS = ("full", "sampled")
+# Seeds key the counter-based streams (slfm_cli/rng.py) as unsigned 64-bit words; a larger or a
+# negative seed would be wrapped onto another seed's streams, so only 0..2^63-1 are accepted
+# (the range every numpy/torch/Parquet int64 holds as well).
+MAX_SEED = 2**63 - 1
+MAX_TOML_BYTES = 1 << 20  # a run config is a few hundred bytes
+# (low, high) bounds of the integer sizes: generous, but they refuse a value that would only
+# allocate without bound (a 10^6-wide network, 10^6 Euler steps, ...) with one line up front
+BOUNDS: dict[str, tuple[int, int]] = {
+    "model.n_handles": (1, 64),
+    "model.width": (1, 8192),
+    "model.depth": (1, 64),
+    "model.head_depth": (0, 64),
+    "model.n_steps": (1, 1000),
+    # 2^i * pi for i < time_features: past 2^63 in float32 the features are noise, past 2^127 inf
+    "model.time_features": (1, 64),
+    "data.obs_history": (1, 256),
+    "data.action_chunk": (1, 256),
+    "data.n_samples": (1, 10_000_000),
+    "data.n_demos": (1, 100_000),
+    "train.threads": (0, 1024),
+}
 
 
 class ConfigError(ValueError):
@@ -221,14 +244,37 @@ def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any]) -> s
     return "custom"
 
 
+def check_seed(seed, what: str = "seed") -> int:
+    """The seed, or a ConfigError when it lies outside 0..2^63-1 (the streams' range)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"{what} must be an integer in [0, 2**63-1] = [0, {MAX_SEED}], got {seed!r}")
+    return seed
+
+
 def load_toml(path: Path) -> dict[str, Any]:
+    """The TOML file at path as a dict; a missing, unreadable, binary or malformed file is a ConfigError."""
+    path = Path(path)
     try:
+        if path.is_dir():
+            raise ConfigError(f"config file {path} is a folder, not a TOML file")
+        if path.exists() and not path.is_file():
+            raise ConfigError(f"config file {path} is not a regular file")
         with open(path, "rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read(MAX_TOML_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"config file not found: {path}") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read config file {path}: {exc.strerror or type(exc).__name__}") from None
+    if len(raw) > MAX_TOML_BYTES:
+        raise ConfigError(f"config file {path} is larger than {MAX_TOML_BYTES // 1024} KiB: not a run config")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ConfigError(f"config file {path} is not a TOML text file (not UTF-8)") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+        raise ConfigError(f"config file {path} is not valid TOML: {str(exc).splitlines()[0]}") from None
 
 
 def build(
@@ -240,7 +286,12 @@ def build(
     toml: dict[str, Any] | None = None,
     overrides: dict[str, Any] | None = None,
 ) -> RunConfig:
-    """Layer defaults, task defaults, preset, TOML and CLI overrides into one RunConfig."""
+    """Layer defaults, task defaults, preset, TOML and CLI overrides into one RunConfig.
+
+    task, method and seed are the bottom layer (a TOML file's top-level keys replace them);
+    explicitly given CLI options belong in `overrides`, whose top level may hold task, method
+    and seed too, so that they beat the TOML file.
+    """
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
     d = RunConfig().to_dict()
@@ -255,17 +306,41 @@ def build(
     return from_dict(d)
 
 
+def _is_number(x) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _check_sizes_and_floats(cfg: RunConfig) -> None:
+    """Every float finite, every bounded integer size inside BOUNDS, fixed_means a numeric matrix."""
+    for name in _SECTIONS:
+        section = getattr(cfg, name)
+        for f in dataclasses.fields(section):
+            value = getattr(section, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ConfigError(f"config key '{name}.{f.name}' must be finite, got {value!r}")
+    for key, (low, high) in BOUNDS.items():
+        name, attr = key.split(".")
+        value = getattr(getattr(cfg, name), attr)
+        if not low <= value <= high:
+            raise ConfigError(f"{key} must lie in [{low}, {high}], got {value!r}")
+    means = cfg.model.fixed_means
+    if means and not (all(isinstance(row, tuple) and row and all(_is_number(x) and math.isfinite(x) for x in row)
+                          for row in means) and len({len(row) for row in means}) == 1):
+        raise ConfigError("model.fixed_means must be a list of equal-length lists of finite numbers")
+
+
 def validate(cfg: RunConfig) -> None:
     m, loss, data, train, env = cfg.model, cfg.loss, cfg.data, cfg.train, cfg.env
+    check_seed(cfg.seed, "seed")
+    _check_sizes_and_floats(cfg)
     checks = [
         (env.backend in (*BACKENDS, "auto", "none"), f"env.backend must be one of {', '.join(BACKENDS)} or auto"),
         (env.l3_radius in L3_RADII, f"env.l3_radius must be one of {L3_RADII}"),
         (cfg.method in METHODS, f"unknown method '{cfg.method}' (choose from {', '.join(METHODS)})"),
         (m.n_handles >= 1, "model.n_handles must be >= 1"),
-        (m.lift_dim == 0 or m.lift_dim >= m.n_handles, "model.lift_dim must be 0 (= K) or >= n_handles"),
+        (m.lift_dim == 0 or m.n_handles <= m.lift_dim <= 1024,
+         "model.lift_dim must be 0 (= K) or lie in [n_handles, 1024]"),
         (m.lift_scale > 0, "model.lift_scale must be > 0"),
-        (m.width >= 1 and m.depth >= 1 and m.head_depth >= 0, "model width/depth must be positive"),
-        (m.n_steps >= 1, "model.n_steps must be >= 1"),
         (m.source in ("learned", "fixed"), "model.source must be 'learned' or 'fixed'"),
         (m.source != "fixed" or len(m.fixed_means) == m.n_handles,
          "model.fixed_means needs one mean per handle"),
@@ -277,6 +352,7 @@ def validate(cfg: RunConfig) -> None:
         (1 <= data.execute_steps <= data.action_chunk, "data.execute_steps must lie in [1, action_chunk]"),
         (train.epochs >= 1 and train.batch_size >= 1, "train.epochs/batch_size must be >= 1"),
         (train.lr > 0, "train.lr must be > 0"),
+        (train.weight_decay >= 0, "train.weight_decay must be >= 0"),
         (train.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
         (data.n_samples >= 1 and data.n_demos >= 1, "data.n_samples and data.n_demos must be >= 1"),
         (m.sigma_iso >= 0 and m.sigma_min > 0, "model.sigma_iso must be >= 0 and sigma_min > 0"),

@@ -1,5 +1,6 @@
 """Checkpoints: safetensors weights plus JSON metadata, refused loudly when damaged."""
 
+import functools
 import json
 
 import numpy as np
@@ -265,3 +266,137 @@ def test_recover_rolls_a_committed_write_forward_and_a_pending_one_back(tmp_path
     checkpoint.recover(tmp_path)  # idempotent
     assert {p.name for p in tmp_path.iterdir()} == {checkpoint.MODEL_FILE}
     assert (tmp_path / checkpoint.MODEL_FILE).read_bytes() == old + b"new"
+
+
+# --- issue #13: metadata of the wrong structure, impossible sizes, weights that do not fit ---------
+
+def _stored(path):
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    with safe_open(str(path / checkpoint.MODEL_FILE), framework="pt") as fh:
+        meta = json.loads(fh.metadata()["slfm"])
+    return meta, load_file(str(path / checkpoint.MODEL_FILE))
+
+
+def _write(path, meta, tensors):
+    from safetensors.torch import save_file
+
+    path.mkdir(parents=True, exist_ok=True)
+    save_file(tensors, str(path / checkpoint.MODEL_FILE), metadata={"slfm": json.dumps(meta)})
+
+
+def _set(meta, dotted, value):
+    *parents, last = dotted.split(".")
+    d = meta
+    for p in parents:
+        d = d[p]
+    d[last] = value
+
+
+def _without(meta, key):
+    return {k: v for k, v in meta.items() if k != key}
+
+
+BAD_META = {
+    "a list": lambda m: [m],
+    "a string": lambda m: "slfm",
+    "a number": lambda m: 7,
+    "null": lambda m: None,
+    **{f"no {k}": functools.partial(_without, key=k)
+       for k in ("config", "task", "method", "epoch", "obs_norm", "act_norm", "obs_dim", "act_dim")},
+    "task a number": lambda m: {**m, "task": 5},
+    "method null": lambda m: {**m, "method": None},
+    "epoch text": lambda m: {**m, "epoch": "7"},
+    "epoch negative": lambda m: {**m, "epoch": -1},
+    "epoch bool": lambda m: {**m, "epoch": True},
+    "obs_dim zero": lambda m: {**m, "obs_dim": 0},
+    "obs_dim huge": lambda m: {**m, "obs_dim": 10**7},
+    "act_dim float": lambda m: {**m, "act_dim": 2.0},
+    "config a list": lambda m: {**m, "config": [1]},
+    "config unknown key": lambda m: {**m, "config": {**m["config"], "nosuch": 1}},
+    "obs_norm a list": lambda m: {**m, "obs_norm": [0.5]},
+    "obs_norm short": lambda m: {**m, "obs_norm": {"mean": [], "std": []}},
+    "act_norm text": lambda m: {**m, "act_norm": {"mean": ["a", "b"], "std": [1.0, 1.0]}},
+    "act_norm zero std": lambda m: {**m, "act_norm": {"mean": [0.0, 0.0], "std": [0.0, 1.0]}},
+    "task differs from config": lambda m: {**m, "task": "avoiding"},
+}
+
+
+@pytest.mark.parametrize("case", BAD_META)
+def test_metadata_of_the_wrong_structure_is_one_line(tmp_path, case):
+    make_checkpoint(tmp_path / "good")
+    meta, tensors = _stored(tmp_path / "good")
+    _write(tmp_path / "bad", BAD_META[case](meta), tensors)
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load(tmp_path / "bad")
+    msg = one_line_error(e)
+    assert "model.safetensors" in msg and "metadata" in msg
+
+
+@pytest.mark.parametrize("key,value,needle", [
+    ("config.model.width", 10**7, "model.width"),
+    ("config.model.n_steps", 10**6, "model.n_steps"),
+    ("config.model.time_features", -2, "model.time_features"),
+    ("config.seed", 2**64, "seed"),
+    ("config.model.width", "wide", "model.width"),
+    ("config.loss.alpha", 5.0, "alpha"),
+    ("config.model", [1], "model"),
+])
+def test_impossible_config_in_metadata_is_one_line(tmp_path, key, value, needle):
+    make_checkpoint(tmp_path / "good")
+    meta, tensors = _stored(tmp_path / "good")
+    _set(meta, key, value)
+    _write(tmp_path / "bad", meta, tensors)
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load(tmp_path / "bad")
+    msg = one_line_error(e)
+    assert "invalid config" in msg and needle in msg
+
+
+@pytest.mark.parametrize("case", ["wider config", "missing tensor", "extra tensor", "reshaped tensor",
+                                  "obs_dim off"])
+def test_weights_that_do_not_fit_the_metadata_are_one_line(tmp_path, case):
+    make_checkpoint(tmp_path / "good")
+    meta, tensors = _stored(tmp_path / "good")
+    name = sorted(tensors)[0]
+    if case == "wider config":
+        meta["config"]["model"]["width"] = 32
+    elif case == "missing tensor":
+        del tensors[name]
+    elif case == "extra tensor":
+        tensors["intruder"] = torch.zeros(3)
+    elif case == "reshaped tensor":
+        tensors[name] = torch.zeros(tensors[name].numel() + 1)
+    else:
+        meta["obs_dim"], meta["obs_norm"] = 3, {"mean": [0.0] * 3, "std": [1.0] * 3}
+    _write(tmp_path / "bad", meta, tensors)
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load(tmp_path / "bad")
+    assert "does not match its config" in one_line_error(e)
+
+
+def test_metadata_claiming_a_huge_policy_is_refused_without_building_it(tmp_path, monkeypatch):
+    """Width 8192 x depth 64 is a valid config (tens of GB of weights): a file whose tensors are
+    tiny is refused from their shapes, and the policy is never built outside torch's meta device."""
+    make_checkpoint(tmp_path / "good")
+    meta, tensors = _stored(tmp_path / "good")
+    meta["config"]["model"].update(width=8192, depth=64, head_depth=64)
+    _write(tmp_path / "bad", meta, tensors)
+    real = checkpoint.build_policy
+
+    def meta_only(*args, **kw):
+        assert torch.get_default_device().type == "meta", "a real policy was built from the metadata"
+        return real(*args, **kw)
+
+    monkeypatch.setattr(checkpoint, "build_policy", meta_only)
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load(tmp_path / "bad")
+    assert "does not match its config" in one_line_error(e)
+
+
+def test_checkpoint_path_that_is_a_folder_is_one_line(tmp_path):
+    (tmp_path / checkpoint.MODEL_FILE).mkdir()
+    with pytest.raises(CheckpointError) as e:
+        checkpoint.load(tmp_path)
+    assert "not a regular file" in one_line_error(e)

@@ -169,3 +169,98 @@ def test_avoiding_backend_resolution(tmp_path):
         task.resolve(forced, tmp_path)
     with pytest.raises(ConfigError, match="env.l3_radius"):
         build(task="avoiding", task_defaults=task.defaults(), overrides={"env": {"l3_radius": 0.04}})
+
+
+# --- issue #13: seeds, size bounds, non-finite values, option precedence, unreadable files ----------
+
+def _avoiding(**kw):
+    from tasks.avoiding_task import AvoidingTask
+
+    return build(task="avoiding", task_defaults=AvoidingTask().defaults(), **kw)
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63, 2**64, 2**64 + 3])
+def test_seed_outside_the_stream_range_is_refused(seed):
+    with pytest.raises(ConfigError, match=r"seed must be an integer in \[0, 2\*\*63-1\]"):
+        build(seed=seed)
+    with pytest.raises(ConfigError, match="seed"):
+        build(toml={"seed": seed})
+    with pytest.raises(ConfigError, match="--seed"):
+        config.check_seed(seed, "--seed")
+
+
+def test_seed_range_ends_are_accepted():
+    assert build(seed=0).seed == 0 and build(seed=config.MAX_SEED).seed == config.MAX_SEED == 2**63 - 1
+    with pytest.raises(ConfigError):
+        config.check_seed(True)
+
+
+@pytest.mark.parametrize("key", sorted(config.BOUNDS))
+def test_size_bounds(key):
+    section, name = key.split(".")
+    low, high = config.BOUNDS[key]
+    for bad in (low - 1, high + 1, -2, 10**12):
+        if low <= bad <= high:
+            continue
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")) as err:
+            _avoiding(overrides={section: {name: bad}})
+        assert "\n" not in str(err.value) and str(bad) in str(err.value)
+    for good in (low, high):
+        overrides = {section: {name: good}}
+        if key == "data.action_chunk":
+            overrides["data"]["execute_steps"] = 1
+        assert getattr(getattr(_avoiding(overrides=overrides), section), name) == good
+
+
+def test_the_bounds_the_issue_names():
+    for section, name, value in [("model", "width", 10**6), ("model", "n_steps", 10**6), ("model", "depth", 10**4),
+                                 ("model", "time_features", -2), ("model", "n_handles", 10**4),
+                                 ("train", "threads", -1)]:
+        with pytest.raises(ConfigError, match=f"{section}.{name}"):
+            build(overrides={section: {name: value}})
+    with pytest.raises(ConfigError, match="weight_decay"):
+        build(overrides={"train": {"weight_decay": -1.0}})
+    with pytest.raises(ConfigError, match="lift_dim"):
+        build(method="slfm", overrides={"model": {"lift_dim": 10**6}})
+
+
+@pytest.mark.parametrize("section,name,value", [("train", "lr", float("inf")), ("loss", "beta", float("nan")),
+                                                ("model", "sigma_min", float("inf")),
+                                                ("train", "weight_decay", float("nan"))])
+def test_non_finite_values_are_refused(section, name, value):
+    with pytest.raises(ConfigError, match=f"{section}.{name}"):
+        build(overrides={section: {name: value}})
+
+
+@pytest.mark.parametrize("means", [[[0.0, "a"], [1.0, 2.0]], [[0.0], [1.0, 2.0]], [[0.0, float("nan")], [1.0, 2.0]],
+                                   [1.0, 2.0], [[True, 0.0], [1.0, 2.0]]])
+def test_malformed_fixed_means_are_refused(means):
+    with pytest.raises(ConfigError, match="fixed_means"):
+        build(overrides={"model": {"fixed_means": means}})
+
+
+def test_explicit_options_in_overrides_beat_the_toml():
+    toml = {"task": "avoiding", "method": "fm", "seed": 3}
+    assert (build(toml=toml).task, build(toml=toml).method, build(toml=toml).seed) == ("avoiding", "fm", 3)
+    cfg = build(toml=toml, overrides={"task": "crossing", "method": "cpd", "seed": 1})
+    assert (cfg.task, cfg.method, cfg.seed) == ("crossing", "cpd", 1)
+
+
+def test_unreadable_toml_files(tmp_path):
+    import os
+
+    folder = tmp_path / "dir.toml"
+    folder.mkdir()
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(bytes(range(256)))
+    nul = tmp_path / "nul.toml"
+    nul.write_bytes(b"seed = 1\x00\n")
+    large = tmp_path / "large.toml"
+    large.write_text("# " + "x" * config.MAX_TOML_BYTES + "\n")
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    for path, needle in [(folder, "is a folder"), (binary, "not a TOML text file"), (nul, "not valid TOML"),
+                         (large, "larger than"), (fifo, "not a regular file")]:
+        with pytest.raises(ConfigError, match=needle) as err:
+            config.load_toml(path)
+        assert "\n" not in str(err.value) and str(path) in str(err.value)

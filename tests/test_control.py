@@ -21,15 +21,18 @@ TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
 
 
 @pytest.fixture(scope="module")
-def cks(tmp_path_factory):
+def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("control")
     task = get_task("avoiding")
-    out = {}
     for method in ("slfm", "fm"):
         cfg = task.resolve(build("avoiding", method, 0, task.defaults(), overrides=TINY), None)
         train(cfg, task.dataset(cfg, None), root / method, progress=False)
-        out[method] = checkpoint.load(root / method)
-    return out
+    return {m: root / m for m in ("slfm", "fm")}
+
+
+@pytest.fixture(scope="module")
+def cks(runs):
+    return {m: checkpoint.load(p) for m, p in runs.items()}
 
 
 @pytest.fixture(scope="module")
@@ -124,3 +127,39 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
     line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
     # 22 of 24 reached; the two failures are the least frequent free routes, so breadth 10 and 15 are full
     assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--targets", "013,9xx"], "unknown route"), (["--every", "0"], "--every"),
+    (["--fit-episodes", "0-40", "--test-episodes", "30-70"], "overlap"), (["--search", "bfs"], "--search"),
+    (["--elites", "9", "--population", "4"], "--elites")])
+def test_cli_control_errors(runs, tmp_path, args, needle):
+    from cli_errors import single_error
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+
+    result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["slfm"]), "--out", str(tmp_path / "o"),
+                                      *args])
+    single_error(result, needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_cli_control_writes_one_row_per_target_and_fm_gets_the_free_row(runs, tmp_path):
+    from cli_errors import single_error
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+
+    base = ["--out", str(tmp_path), "--targets", "012,123", "--slots", "1", "--fit-episodes", "0-1",
+            "--test-episodes", "10-11"]
+    result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["slfm"]), *base])
+    assert result.exit_code == 0, result.output
+    table = pd.read_parquet(tmp_path / "avoiding_control-slfm-s0.parquet")
+    assert list(table.target) == ["012", "123"] and (table.backend == "pointmass").all()
+    single_error(CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), "--search", "cem", *base]),
+                 "no handles")
+    result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), *base])
+    assert result.exit_code == 0, result.output
+    free = pd.read_parquet(tmp_path / "avoiding_control-fm-s0.parquet")
+    assert (free.search == "none").all() and free.test_success.isna().all() and free.free_success.notna().all()

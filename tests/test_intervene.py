@@ -178,12 +178,12 @@ class SpyRollouts(Rollouts):
 
         self._spy = spy
 
-    def policy_call(self, state, rows, intervention, calls_log):
+    def policy_call(self, state, rows, intervention, calls_log, schedule=None):
         self._rows, self._calls = rows.copy(), state.calls[rows].copy()
         real = rollout_mod.sample_rows
         rollout_mod.sample_rows = self._spy  # policy_call looks it up in its module at call time
         try:
-            super().policy_call(state, rows, intervention, calls_log)
+            super().policy_call(state, rows, intervention, calls_log, schedule)
         finally:
             rollout_mod.sample_rows = real
 
