@@ -264,6 +264,11 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
         problem = _first_line(exc)
     if problem:
         raise CheckpointError(f"checkpoint {file} does not match its config: {problem}")
+    bad = sorted(name for name, t in tensors.items()
+                 if (t.is_floating_point() or t.is_complex()) and not bool(torch.isfinite(t).all()))
+    if bad:
+        raise CheckpointError(f"checkpoint {file} has non-finite weights (nan or inf in {', '.join(bad[:3])}"
+                              f"{', ...' if len(bad) > 3 else ''})")
     try:
         policy = build_policy(cfg, meta["obs_dim"], meta["act_dim"])
         policy.load_state_dict(tensors)

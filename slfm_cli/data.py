@@ -57,10 +57,21 @@ class Normalizer:
 
     @classmethod
     def fit(cls, x: np.ndarray, enabled: bool = True) -> Normalizer:
+        """Fitted to the rows of x; non-finite data, or data so large that the mean or spread
+        overflows (a normaliser that would turn every input into nan or 0), is a DataError."""
+        x = np.asarray(x)
+        if not np.isrealobj(x) or not np.issubdtype(x.dtype, np.number):
+            raise DataError(f"cannot fit a normaliser to data of dtype {x.dtype} (real numbers expected)")
+        if not np.isfinite(x).all():
+            raise DataError("cannot fit a normaliser: the training data hold non-finite values")
         if not enabled:
             return cls(np.zeros(x.shape[1]), np.ones(x.shape[1]))
-        std = x.std(0)
-        return cls(x.mean(0), np.where(std < 1e-6, 1.0, std))
+        with np.errstate(over="ignore", invalid="ignore"):
+            mean, std = x.mean(0), x.std(0)
+        if not (np.isfinite(mean).all() and np.isfinite(std).all()):
+            raise DataError("cannot fit a normaliser: the training data's mean or spread overflows "
+                            f"(largest magnitude {float(np.abs(x).max()):.3g})")
+        return cls(mean, np.where(std < 1e-6, 1.0, std))
 
     def encode(self, x):
         if isinstance(x, torch.Tensor):

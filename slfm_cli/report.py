@@ -36,12 +36,34 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
                 raise TableError(f"report: {_first_line(exc)}") from None
             except pa.ArrowException as exc:
                 raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
+            _check_columns(path, kind, df)
             if kind.startswith("avoiding_"):
-                df = _label_avoiding_rows(df, meta)
+                df = _label_avoiding_rows(df, meta, path)
             found.setdefault(kind, []).append(df)
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
     return {k: pd.concat(v, ignore_index=True) for k, v in found.items()}
+
+
+# The columns the report reads from each primary table; a table of one of these kinds without
+# them, or without rows, is not a run's output and is refused by name.
+REQUIRED_COLUMNS = {
+    "avoiding_episodes": ("method", "seed", "episode", "success", "collision", "steps", "route"),
+    "avoiding_interventions": ("method", "seed", "state_id", "intervention", "handle_a", "handle_b", "route_a",
+                               "route_b", "success_a", "success_b", "future_sep_m"),
+    "crossing_samples": ("method", "seed", "kind", "handle", "a_x", "a_y"),
+}
+
+
+def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
+    required = REQUIRED_COLUMNS.get(kind)
+    if required is None:
+        return
+    missing = [c for c in required if c not in df.columns]
+    if missing:
+        raise TableError(f"report: {path} is a {kind} table without the column(s) {', '.join(missing)}")
+    if len(df) == 0:
+        raise TableError(f"report: {path} is a {kind} table with no rows")
 
 
 def _first_line(exc: Exception) -> str:
@@ -71,23 +93,32 @@ def _kind_or_fail(path: Path) -> str | None:
     return kind
 
 
-def _label_avoiding_rows(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
+def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
     """Backend, obstacle radius and preset of every Avoiding row, so no report row mixes them.
 
-    Tables written before backends existed were all made on the point mass.
+    Tables written before backends existed were all made on the point mass. Metadata whose
+    config is not a dict of sections is a TableError naming the file.
     """
     from tasks.avoiding_task import AvoidingTask
 
     from .config import preset_of
 
+    config = meta.get("config") or {}
+    if not isinstance(config, dict) or not all(isinstance(config.get(s, {}), dict)
+                                               for s in ("data", "model", "loss", "train")):
+        raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
+    try:
+        execute_steps = int(config.get("data", {}).get("execute_steps", 1))
+        preset = preset_of(config, AvoidingTask().defaults())
+    except (TypeError, ValueError, AttributeError, KeyError):
+        raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
     df = df.copy()
     if "backend" not in df.columns:
         df["backend"] = meta.get("backend", "pointmass")
     if "l3_radius" not in df.columns:
         df["l3_radius"] = meta.get("l3_radius", 0.025)
-    config = meta.get("config") or {}
-    df["preset"] = preset_of(config, AvoidingTask().defaults())
-    df["execute_steps"] = int(config.get("data", {}).get("execute_steps", 1))
+    df["preset"] = preset
+    df["execute_steps"] = execute_steps
     return df
 
 

@@ -298,6 +298,13 @@ class AvoidingEnv:
         moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
         live = np.flatnonzero(moving)
         commanded = setpoints[live]
+        if not np.isfinite(commanded).all():
+            # refused before the simulator sees it (MuJoCo would write MUJOCO_LOG.TXT into the
+            # working folder); a DataError (a ValueError) so the CLI reports it as one line
+            from slfm_cli.data import DataError
+
+            raise DataError("non-finite setpoints (nan or inf) reached the environment: the policy's actions "
+                            "are not finite")
         out = self.physics.step(s.physics[live], commanded)
         s.physics[live] = out.states
         s.commanded[live] = commanded

@@ -69,6 +69,16 @@ def _demo_from_rows(name: str, commanded: np.ndarray, positions: np.ndarray) -> 
     )
 
 
+# Bound on every coordinate of a demonstration (metres): the Avoiding table is well inside it, and
+# values beyond it (1e300, say) would overflow the normaliser's spread without being non-finite.
+MAX_POSITION_M = 10.0
+
+
+def _first_line(exc: Exception) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0][:200] if text else type(exc).__name__
+
+
 def _load_file(path: Path) -> Demo:
     try:
         content = load_numpy_pickle(path)
@@ -81,12 +91,21 @@ def _load_file(path: Path) -> Demo:
     for key in REQUIRED_KEYS:
         if key not in robot:
             raise DataError(f"{path}: missing key 'robot.{key}'")
-        value = np.asarray(robot[key])
+        try:
+            value = np.asarray(robot[key])
+        except (ValueError, TypeError) as err:  # ragged nested lists, objects numpy cannot stack
+            raise DataError(f"{path}: 'robot.{key}' is not a numeric array ({_first_line(err)})") from None
         if value.ndim != 2 or value.shape[1] != 3 or value.shape[0] < 2:
             raise DataError(f"{path}: 'robot.{key}' must have shape (T >= 2, 3), got {value.shape}")
-        if not np.issubdtype(value.dtype, np.number) or not np.isfinite(value).all():
+        if not (np.issubdtype(value.dtype, np.integer) or np.issubdtype(value.dtype, np.floating)):
+            raise DataError(f"{path}: 'robot.{key}' has dtype {value.dtype}; real positions in metres expected")
+        if not np.isfinite(value).all():
             raise DataError(f"{path}: 'robot.{key}' has non-finite or non-numeric values")
-        arrays[key] = value[:, :2].astype(np.float64)
+        value = value.astype(np.float64)
+        if np.abs(value).max() > MAX_POSITION_M:
+            raise DataError(f"{path}: 'robot.{key}' has a position of magnitude {np.abs(value).max():.3g} m; "
+                            f"a table-top demonstration stays within {MAX_POSITION_M:g} m")
+        arrays[key] = value[:, :2]
     if arrays["c_pos"].shape != arrays["des_c_pos"].shape:
         raise DataError(f"{path}: c_pos and des_c_pos have different lengths")
     return _demo_from_rows(path.stem, arrays["des_c_pos"], arrays["c_pos"])
