@@ -7,6 +7,7 @@ these tests by loading what it should refuse, not by exhausting the machine).
 import os
 import pickle
 import struct
+import sys
 import threading
 
 import numpy as np
@@ -237,4 +238,25 @@ def test_cli_train_on_a_bomb_gives_one_error_line(tmp_path):
     result = CliRunner().invoke(app, ["train", "--task", "avoiding", "--data", str(tmp_path / "data"),
                                       "--out", str(tmp_path / "run"), "--epochs", "1", "--no-progress"])
     single_error(result, "env_000_00.pkl", "more than 100,000 items")
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="RLIMIT_AS is enforced on Linux")
+@pytest.mark.parametrize("case", ["memo bomb", "huge reconstruct"])
+def test_bombs_are_refused_within_a_memory_and_time_bound(tmp_path, case):
+    """The CLI on each bomb, in a child limited to 3 GiB of address space and 60 s: one error line."""
+    import subprocess
+
+    blob = (PROTO4 + robot_dict(memo_nested_lists(levels=8, width=100)) if case == "memo bomb"
+            else reconstruct((10**7, 3)))
+    data = tmp_path / "root" / "d3il" / "avoiding" / "data"
+    write(data, "env_000_00.pkl", blob)
+    limit = 3 * 1024**3
+    code = (f"import resource, sys; resource.setrlimit(resource.RLIMIT_AS, ({limit}, {limit})); "
+            "sys.argv = ['slfm'] + sys.argv[1:]; from slfm_cli.cli import main; main()")
+    args = ["train", "--task", "avoiding", "--data", str(tmp_path / "root"), "--set", "env.backend=pointmass",
+            "--out", str(tmp_path / "run"), "--no-progress"]
+    result = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=60)
+    lines = result.stderr.strip().splitlines()
+    assert result.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: "), result.stderr[-2000:]
     assert not (tmp_path / "run" / "model.safetensors").exists()
