@@ -115,26 +115,32 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
         chosen = _cem(ck, cfg, physics, fit, K)
     schedules = np.stack([chosen[t][0] for t in cfg.targets])
     tested = rollout_schedules(ck, physics, cfg.seed, schedules, test, cfg.every)
-    free = rollout_schedules(ck, physics, cfg.seed, np.full((1, cfg.slots), -1), test, cfg.every)
+    free = _free_success(ck, cfg, physics)
     rows = []
     for i, target in enumerate(cfg.targets):
         mine = tested[tested.schedule == i]
         rows.append({"target": target, "schedule": "".join(map(str, chosen[target][0])),
                      "fit_success": chosen[target][1], "test_success": float(_reached(mine, target).mean()),
-                     "free_success": float(_reached(free, target).mean()),
+                     "free_success": free[target],
                      "test_routes": mine.route.value_counts().to_json(), "fit_episodes": len(fit),
                      "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots})
     return pd.DataFrame(rows)
 
 
+def _free_success(ck: Checkpoint, cfg: ControlConfig, physics) -> dict[str, float]:
+    """Each target's rate of ending successfully on it under free sampling, on the test streams."""
+    free = rollout_schedules(ck, physics, cfg.seed, np.full((1, cfg.slots), -1), np.arange(*cfg.test_episodes),
+                             cfg.every)
+    return {t: float(_reached(free, t).mean()) for t in cfg.targets}
+
+
 def free_baseline(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
-    """Methods without handles: each target's commanded-route success of free sampling on the test streams."""
-    test = np.arange(*cfg.test_episodes)
-    free = rollout_schedules(ck, physics, cfg.seed, np.full((1, cfg.slots), -1), test, cfg.every)
+    """Methods without handles: only the free-sampling rate of each target."""
+    free = _free_success(ck, cfg, physics)
+    n_test = cfg.test_episodes[1] - cfg.test_episodes[0]
     return pd.DataFrame([{"target": t, "schedule": "", "fit_success": np.nan, "test_success": np.nan,
-                          "free_success": float(_reached(free, t).mean()), "test_routes": "",
-                          "fit_episodes": 0, "test_episodes": len(test), "search": "none", "every": cfg.every,
-                          "slots": cfg.slots} for t in cfg.targets])
+                          "free_success": free[t], "test_routes": "", "fit_episodes": 0, "test_episodes": n_test,
+                          "search": "none", "every": cfg.every, "slots": cfg.slots} for t in cfg.targets])
 
 
 def _cem(ck: Checkpoint, cfg: ControlConfig, physics, fit: np.ndarray, K: int) -> dict:

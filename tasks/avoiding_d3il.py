@@ -158,9 +158,9 @@ class D3ILPhysics:
                               bias=slice(n_mj + 10, n_mj + 17), contact=n_mj + 17, size=n_mj + 18)
         self.state_size = self.layout.size
         self._tcp_body = self.model.body("tcp").id
-        self._contact_cols = np.concatenate([np.arange(self.model.sensor(f"rod_{name}").adr[0],
-                                                       self.model.sensor(f"rod_{name}").adr[0] + 1)
-                                             for name, *_ in obstacle_table(l3_radius)])
+        # each contact sensor has one value (`found`) at its address
+        self._contact_cols = np.array([self.model.sensor(f"rod_{name}").adr[0]
+                                       for name, *_ in obstacle_table(l3_radius)])
         self._batch = None
         self.ik_s = self.mujoco_s = 0.0  # time in the IK and in the physics steps (benchmarks read them)
         self._reset_row = self._reset_state()
