@@ -368,8 +368,21 @@ def _read_part(path: Path, run_id: str) -> pd.DataFrame:
 
 def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, physics, progress: bool = True
               ) -> tuple[Path, dict]:
-    """Run the protocol on a backend's physics with resumable parts under out_dir; returns the final
-    table's path and timing.
+    """Run the Avoiding protocol on a backend's physics with resumable parts under out_dir;
+    returns the final table's path and timing."""
+    return run_protocol(
+        ck, cfg, out_dir, tag, {"backend": physics.name, "l3_radius": physics.l3_radius},
+        lambda timing: find_matched_states(ck, cfg, physics, timing),
+        lambda chunk, timing: run_chunk(ck, cfg, chunk, physics, timing), "avoiding_interventions", progress)
+
+
+def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict, find_states, run_part,
+                 kind: str, progress: bool = True,
+                 hint: str = "lower --entropy-threshold or raise --candidates") -> tuple[Path, dict]:
+    """A protocol run of any task in resumable parts: `find_states(timing)` names the matched
+    states, `run_part(states, timing)` makes the rows of a chunk of them; the table
+    `out_dir/KIND-TAG.parquet` gets env_columns (the environment's identity) in front; `hint`
+    says how to find states when there are none.
 
     The parts folder `out_dir/.intervene-TAG/` is locked while a run writes it (a second run on it
     is refused); every part carries the run identity (a hash of the arguments) in its metadata and
@@ -382,8 +395,7 @@ def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, phy
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     parts = out_dir / f".intervene-{tag}"
-    args = {"intervene": cfg.to_dict(), "checkpoint_config": ck.cfg.to_dict(), "epoch": ck.epoch,
-            "backend": physics.name, "l3_radius": physics.l3_radius}
+    args = {"intervene": cfg.to_dict(), "checkpoint_config": ck.cfg.to_dict(), "epoch": ck.epoch, **env_columns}
     run_id = _run_id(args)
     identity = {"run_id": run_id}
     lock = _lock_parts(parts)
@@ -398,11 +410,11 @@ def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, phy
         if states_file.exists():
             states = _read_part(states_file, run_id)
         else:
-            states = find_matched_states(ck, cfg, physics, timing)
+            states = find_states(timing)
             write_table(states, states_file, "intervene_states", ck.cfg.to_dict(), identity)
         if len(states) == 0:
             _discard_parts(parts)  # nothing to resume: a rerun with other arguments must not be refused
-            raise ConfigError("no matched decision state found: lower --entropy-threshold or raise --candidates")
+            raise ConfigError(f"no matched decision state found: {hint}")
         missing = [label for label, _ in cfg.rules() if label not in set(states.decision_rule)]
         if missing:
             timing["rules_without_states"] = missing  # reported as 0 rows, with a warning, by the CLI
@@ -414,19 +426,17 @@ def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, phy
             for i, chunk in enumerate(chunks):
                 part = parts / f"part-{i:04d}.parquet"
                 if not part.exists():
-                    write_table(run_chunk(ck, cfg, chunk, physics, timing), part, "intervene_part",
-                                ck.cfg.to_dict(), identity)
+                    write_table(run_part(chunk, timing), part, "intervene_part", ck.cfg.to_dict(), identity)
                 bar.update(task, advance=len(chunk))
         table = pd.concat([_read_part(parts / f"part-{i:04d}.parquet", run_id) for i in range(len(chunks))],
                           ignore_index=True)
-        table.insert(0, "l3_radius", physics.l3_radius)
-        table.insert(0, "backend", physics.name)
+        for name, value in reversed(list(env_columns.items())):
+            table.insert(0, name, value)
         table.insert(0, "seed", ck.cfg.seed)
         table.insert(0, "method", ck.cfg.method)
         timing["total_s"] = time.perf_counter() - t0
-        target = out_dir / f"avoiding_interventions-{tag}.parquet"
-        write_table(table, target, "avoiding_interventions", ck.cfg.to_dict(), {"intervene": cfg.to_dict(),
-                                                                                "timing": timing})
+        target = out_dir / f"{kind}-{tag}.parquet"
+        write_table(table, target, kind, ck.cfg.to_dict(), {"intervene": cfg.to_dict(), "timing": timing})
         _discard_parts(parts)
     finally:
         os.close(lock)

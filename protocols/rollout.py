@@ -1,10 +1,14 @@
-"""Batched closed-loop rollouts of a flow policy in Avoiding.
+"""Batched closed-loop rollouts of a flow policy on a batch environment (Avoiding, PushT).
 
 All live episodes advance together: one batched policy call whenever their open-loop
 chunk is used up (with a fixed chunk schedule that is every `execute_steps` control
 steps for all of them at once). The draws of policy call c of episode e are keyed by
 (seed, e, c, purpose), so a batch of 480 and a single replayed episode draw the same
 numbers, and branches that share a prefix stay matched after an intervention.
+
+An environment supplies initial_state(episodes), snapshot/restore of a state with take and
+concatenate, observation, live, steps, step(actions, active) and POSITION, the slice of an
+observation frame that holds the position the call log records.
 """
 
 from __future__ import annotations
@@ -19,7 +23,6 @@ import torch
 from slfm_cli import rng
 from slfm_cli.checkpoint import Checkpoint
 from slfm_cli.policy import sample_rows
-from tasks.avoiding import AvoidingEnv, AvoidingState
 
 NOISE = "policy/source_noise"
 HANDLE = "policy/handle"
@@ -68,7 +71,7 @@ class OpenLoopSchedule:
 
 @dataclass
 class RolloutState:
-    env: AvoidingState
+    env: object  # the environment's state (AvoidingState, PushTState)
     history: np.ndarray  # (n, obs_history, obs_dim) raw observations, oldest first
     chunk: np.ndarray  # (n, action_chunk, act_dim) raw actions of the last policy call
     chunk_pos: np.ndarray  # (n,) next chunk index to execute
@@ -84,7 +87,7 @@ class RolloutState:
     def concatenate(states: list[RolloutState]) -> RolloutState:
         out = {f.name: np.concatenate([getattr(s, f.name) for s in states]) for f in fields(RolloutState)
                if f.name != "env"}
-        return RolloutState(env=AvoidingState.concatenate([s.env for s in states]), **out)
+        return RolloutState(env=type(states[0].env).concatenate([s.env for s in states]), **out)
 
 
 @dataclass
@@ -117,22 +120,23 @@ class CallLog:
 
 
 class Rollouts:
-    """Drives an AvoidingEnv with a checkpointed policy; keeps timing of policy vs env."""
+    """Drives a batch environment with a checkpointed policy; keeps timing of policy vs env."""
 
-    def __init__(self, ck: Checkpoint, seed: int, env: AvoidingEnv):
+    def __init__(self, ck: Checkpoint, seed: int, env):
         self.ck, self.seed, self.env = ck, seed, env
         d = ck.cfg.data
         self.obs_history, self.action_chunk, self.execute_steps = d.obs_history, d.action_chunk, d.execute_steps
+        self.act_dim = ck.policy.act_dim // d.action_chunk
         self.policy_s = 0.0
         self.env_s = 0.0
 
     def initial(self, episodes: np.ndarray) -> RolloutState:
         n = len(episodes)
-        self.env.restore(AvoidingEnv(n, self.env.physics).snapshot())
+        self.env.restore(self.env.initial_state(episodes))
         obs = self.env.observation()
         return RolloutState(env=self.env.snapshot(),
                             history=np.repeat(obs[:, None, :], self.obs_history, axis=1),
-                            chunk=np.zeros((n, self.action_chunk, 2)),
+                            chunk=np.zeros((n, self.action_chunk, self.act_dim)),
                             chunk_pos=np.full(n, self.execute_steps, dtype=np.int64),
                             calls=np.zeros(n, dtype=np.int64), episode=np.asarray(episodes, dtype=np.int64))
 
@@ -169,7 +173,7 @@ class Rollouts:
         out = sample_rows(policy, torch.from_numpy(obs).float(), torch.from_numpy(u).float(),
                           torch.from_numpy(eps).float(), handle=forced)
         action = ck.act_norm.decode(out.action.double().numpy())
-        state.chunk[rows] = action.reshape(len(rows), self.action_chunk, 2)
+        state.chunk[rows] = action.reshape(len(rows), self.action_chunk, self.act_dim)
         state.chunk_pos[rows] = 0
         if calls_log is not None:
             p = out.probs.double().numpy()
@@ -178,7 +182,7 @@ class Rollouts:
             calls_log.step.append(self.env.steps()[rows])
             calls_log.handle.append(out.handle.numpy().astype(np.int64))
             calls_log.entropy.append(-(p * np.log(np.clip(p, 1e-300, None))).sum(-1))
-            calls_log.position.append(state.history[rows, -1, 2:4].copy())
+            calls_log.position.append(state.history[rows, -1, self.env.POSITION].copy())
         state.calls[rows] += 1
         self.policy_s += time.perf_counter() - t0
 
@@ -203,7 +207,7 @@ class Rollouts:
                 self.policy_call(state, need, intervention, calls_log, schedule)
             t0 = time.perf_counter()
             rows = np.flatnonzero(live)
-            actions = np.zeros((len(live), 2))
+            actions = np.zeros((len(live), self.act_dim))
             actions[rows] = state.chunk[rows, state.chunk_pos[rows]]
             result = self.env.step(actions, active=live)
             state.chunk_pos[rows] += 1

@@ -172,7 +172,10 @@ def deploy(
     samples: Annotated[int, typer.Option(help=f"crossing: samples per handle and state (1 to {MAX_SAMPLES}).")
                        ] = 2000,
     paths: Annotated[int, typer.Option(help="crossing: integration paths kept per handle (>= 0).")] = 48,
-    episodes: Annotated[int, typer.Option(help=f"avoiding: rollouts (1 to {MAX_EPISODES}).")] = 480,
+    episodes: Annotated[int | None, typer.Option(
+        help=f"avoiding / pusht: rollouts (1 to {MAX_EPISODES}; default 480 / 50).")] = None,
+    first_seed: Annotated[int, typer.Option(
+        help="pusht: reset seed of test episode 0 (Diffusion Policy's test seeds start at 100000).")] = 100_000,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
     trajectories: Annotated[bool, typer.Option(help="avoiding: also write per-step positions.")] = True,
@@ -192,10 +195,11 @@ def deploy(
             raise ConfigError(f"--samples must lie in [1, {MAX_SAMPLES}], got {samples}")
         if paths < 0:
             raise ConfigError(f"--paths must be >= 0, got {paths}")
-        if not 1 <= episodes <= MAX_EPISODES:
+        if episodes is not None and not 1 <= episodes <= MAX_EPISODES:
             raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
         if seed is not None:
             check_seed(seed, "--seed")
+        check_seed(first_seed, "--first-seed")
         ck = ck_mod.load(checkpoint, expect_task=task)
         cfg = ck.cfg
         eval_seed = cfg.seed if seed is None else seed
@@ -209,7 +213,26 @@ def deploy(
             write_table(table, out / f"crossing_samples-{tag}.parquet", "crossing_samples", cfg.to_dict(), extra)
             write_table(path_table, out / f"crossing_paths-{tag}.parquet", "crossing_paths", cfg.to_dict(), extra)
             typer.echo(f"wrote {len(table)} samples to {out}")
+        elif cfg.task == "pusht":
+            from protocols.deploy_pusht import deploy_pusht
+            from tasks.pusht import simulator_version
+
+            n = 50 if episodes is None else episodes
+            if backend is not None and backend != "gym-pusht":
+                raise ConfigError(f"PushT runs on gym-pusht only, not --backend {backend}")
+            tag += "" if first_seed == 100_000 else f"-t{first_seed}"
+            out = _output_dir(out, "--out")
+            episodes_df, steps_df, timing = deploy_pusht(ck, eval_seed, n, first_seed, keep_trajectories=trajectories)
+            extra.update(timing=timing, backend="gym-pusht", simulator=simulator_version(), first_seed=first_seed)
+            write_table(episodes_df, out / f"pusht_episodes-{tag}.parquet", "pusht_episodes", cfg.to_dict(), extra)
+            if trajectories:
+                write_table(steps_df, out / f"pusht_steps-{tag}.parquet", "pusht_steps", cfg.to_dict(), extra)
+            else:
+                _drop_stale_steps(out / f"pusht_steps-{tag}.parquet")
+            typer.echo(f"{n} episodes: mean max coverage {episodes_df.max_coverage.mean():.3f}, success "
+                       f"{episodes_df.success.mean():.3f}; {timing['total_s']:.1f} s -> {out}")
         else:
+            episodes = 480 if episodes is None else episodes
             from protocols.deploy import deploy_avoiding
 
             physics, suffix = _avoiding_physics(cfg, backend, l3_radius, allow_backend_change, data)
@@ -226,18 +249,24 @@ def deploy(
             steps_file = out / f"avoiding_steps-{tag}.parquet"
             if trajectories:
                 write_table(steps_df, steps_file, "avoiding_steps", cfg.to_dict(), extra)
-            elif steps_file.exists() or steps_file.is_symlink():
-                # an older deployment's per-step table of this tag would pair its rollouts with these
-                try:
-                    steps_file.unlink()
-                except OSError as exc:
-                    _fail(f"cannot remove {steps_file}, an older deployment's per-step table of this tag "
-                          f"({exc.strerror or type(exc).__name__}); remove it by hand")
-                typer.echo(f"removed {steps_file.name}: it held an older deployment's rollouts")
+            else:
+                _drop_stale_steps(steps_file)
             typer.echo(f"{episodes} episodes: success {episodes_df.success.mean():.3f}; "
                        f"{timing['total_s']:.1f} s -> {out}")
     except _known_errors() as exc:
         _fail(str(exc))
+
+
+def _drop_stale_steps(steps_file: Path) -> None:
+    """Remove an older deployment's per-step table of this tag: it would pair its rollouts with these."""
+    if not (steps_file.exists() or steps_file.is_symlink()):
+        return
+    try:
+        steps_file.unlink()
+    except OSError as exc:
+        _fail(f"cannot remove {steps_file}, an older deployment's per-step table of this tag "
+              f"({exc.strerror or type(exc).__name__}); remove it by hand")
+    typer.echo(f"removed {steps_file.name}: it held an older deployment's rollouts")
 
 
 @app.command()
@@ -246,17 +275,23 @@ def intervene(
     out: Annotated[Path, typer.Option(help="Folder for the per-pair table.", **OutOpt)],
     pairs: Annotated[str, typer.Option(help="'all' (every unordered pair) or a list like 0-1,2-3.")] = "all",
     window: Annotated[int, typer.Option(help="Policy calls the intervention lasts.")] = 5,
-    states: Annotated[int, typer.Option(help="Matched decision states.")] = 64,
+    states: Annotated[int | None, typer.Option(help="Matched decision states (default avoiding 64, pusht 50).")
+                      ] = None,
     entropy_threshold: Annotated[float, typer.Option(
         help="Decision call: entropy of pi(.|s) at least this fraction of ln K.")] = 0.5,
     candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
-    chunk: Annotated[int, typer.Option(help="Matched states per resumable part.")] = 16,
+    chunk: Annotated[int | None, typer.Option(help="Matched states per resumable part (default 16, pusht 10).")
+                     ] = None,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     decision: Annotated[str, typer.Option(
         help="Decision rule: band (first call in the pre-obstacle band) | depth (first call past each --depths y).")
                         ] = "band",
     depths: Annotated[str, typer.Option(help="--decision depth: increasing y values, e.g. -0.25,-0.05,0.2.")] = "",
     min_prefix_calls: Annotated[int, typer.Option(help="Decision call index at least this (any rule).")] = 0,
+    near: Annotated[float, typer.Option(
+        help="pusht: decision call = first call with the agent this close (px) to the T, before any contact.")
+                    ] = 60.0,
+    first_seed: Annotated[int, typer.Option(help="pusht: reset seed of candidate episode 0.")] = 100_000,
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -264,6 +299,18 @@ def intervene(
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
     """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
+    if _checkpoint_task(checkpoint) == "pusht":
+        avoiding_only = {"--entropy-threshold": entropy_threshold != 0.5, "--decision": decision != "band",
+                         "--depths": depths != "", "--backend": backend is not None,
+                         "--l3-radius": l3_radius is not None, "--allow-backend-change": allow_backend_change}
+        given = [name for name, changed in avoiding_only.items() if changed]
+        if given:
+            _fail(f"{', '.join(given)}: Avoiding options; a PushT checkpoint takes --near and --first-seed")
+        _intervene_pusht(checkpoint, out, pairs, window, 50 if states is None else states, near, candidates,
+                         10 if chunk is None else chunk, seed, first_seed, min_prefix_calls, progress)
+        return
+    states = 64 if states is None else states
+    chunk = 16 if chunk is None else chunk
     try:
         from slfm_cli import checkpoint as ck_mod
         from slfm_cli.config import ConfigError, check_seed
@@ -303,6 +350,46 @@ def intervene(
         _fail(str(exc))
     for label in timing.get("rules_without_states", []):
         typer.echo(f"warning: no free episode has a decision call under rule '{label}': it has 0 rows", err=True)
+    typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
+
+
+def _checkpoint_task(checkpoint: Path) -> str | None:
+    """The task a checkpoint names (None when it cannot be read: the loader then says why)."""
+    try:
+        from slfm_cli import checkpoint as ck_mod
+
+        return ck_mod.load(checkpoint).cfg.task
+    except Exception:  # noqa: BLE001 - the command's own load reports the error
+        return None
+
+
+def _intervene_pusht(checkpoint, out, pairs, window, states, near, candidates, chunk, seed, first_seed,
+                     min_prefix_calls, progress) -> None:
+    try:
+        from protocols.intervene import parse_pairs
+        from protocols.intervene_pusht import PushTInterveneConfig, check_config, intervene_pusht
+        from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.config import ConfigError, check_seed
+
+        if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
+            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
+        if not 0 <= min_prefix_calls < 300:
+            raise ConfigError("--min-prefix-calls must lie in [0, 300)")
+        if seed is not None:
+            check_seed(seed, "--seed")
+        check_seed(first_seed, "--first-seed")
+        ck = ck_mod.load(checkpoint, expect_task="pusht")
+        eval_seed = ck.cfg.seed if seed is None else seed
+        cfg = PushTInterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window,
+                                   n_states=states, near=near, candidates=candidates, chunk=chunk, seed=eval_seed,
+                                   first_seed=first_seed, min_prefix_calls=min_prefix_calls)
+        check_config(cfg)
+        tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
+        tag += "" if first_seed == 100_000 else f"-t{first_seed}"
+        out = _output_dir(out, "--out")
+        target, timing = intervene_pusht(ck, cfg, out, tag, progress=progress)
+    except _known_errors() as exc:
+        _fail(str(exc))
     typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
 
 
@@ -433,15 +520,16 @@ def control(
 def sweep(
     runs: Annotated[Path, typer.Option(help="Folder for the run folders (METHOD-sSEED).", **OutOpt)],
     results: Annotated[Path, typer.Option(help="Folder for the result tables (and report.md).", **OutOpt)],
-    task: Annotated[str, typer.Option(help="crossing | avoiding.")] = "avoiding",
+    task: Annotated[str, typer.Option(help="crossing | avoiding | pusht.")] = "avoiding",
     methods: Annotated[str, typer.Option(help="Comma-separated methods, or 'all'.")] = "slfm,fm",
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0,1,2",
     preset: Annotated[str | None, typer.Option(help="paper | cpu.")] = None,
     set_: Annotated[list[str], typer.Option("--set", help="Training override for every job, repeatable.")] = [],
-    episodes: Annotated[int, typer.Option(help="avoiding: rollouts per deployment.")] = 480,
+    episodes: Annotated[int | None, typer.Option(
+        help="avoiding / pusht: rollouts per deployment (default 480 / 50).")] = None,
     trajectory_seeds: Annotated[str, typer.Option(
         help="avoiding: seeds whose deployment also writes the per-step table.")] = "0",
-    intervene_states: Annotated[int, typer.Option(help="avoiding: also run the protocol (0 = no).")] = 0,
+    intervene_states: Annotated[int, typer.Option(help="avoiding / pusht: also run the protocol (0 = no).")] = 0,
     intervene_methods: Annotated[str, typer.Option(
         help="avoiding: methods the protocol runs for ('all' = every swept method).")] = "all",
     workers: Annotated[int, typer.Option(help="Local jobs at a time (process pool).")] = 2,
@@ -466,6 +554,7 @@ def sweep(
             except ValueError:
                 raise ConfigError(f"{option} must be comma-separated integers, got '{text}'") from None
 
+        episodes = episodes if episodes is not None else 50 if task == "pusht" else 480
         names, protocol = names_of(methods), names_of(intervene_methods)
         unknown = [m for m in names + protocol if m not in METHODS]
         if unknown or not names:

@@ -101,7 +101,9 @@ class DataConfig:
 
 @dataclass(frozen=True)
 class EnvConfig:
-    backend: str = "auto"  # "d3il" | "pointmass" | "auto" (resolved at train time) | "none" (no simulator)
+    # avoiding: "d3il" | "pointmass" | "auto" (resolved at train time); pusht: "gym-pusht";
+    # "none": no simulator (crossing)
+    backend: str = "auto"
     l3_radius: float = 0.025  # level-3 obstacle radius: 0.025 released D3IL, 0.03 the recordings
 
 
@@ -334,7 +336,8 @@ def validate(cfg: RunConfig) -> None:
     check_seed(cfg.seed, "seed")
     _check_sizes_and_floats(cfg)
     checks = [
-        (env.backend in (*BACKENDS, "auto", "none"), f"env.backend must be one of {', '.join(BACKENDS)} or auto"),
+        (env.backend in (*BACKENDS, "auto", "none", "gym-pusht"),
+         f"env.backend must be one of {', '.join(BACKENDS)}, gym-pusht or auto"),
         (env.l3_radius in L3_RADII, f"env.l3_radius must be one of {L3_RADII}"),
         (cfg.method in METHODS, f"unknown method '{cfg.method}' (choose from {', '.join(METHODS)})"),
         (m.n_handles >= 1, "model.n_handles must be >= 1"),

@@ -34,12 +34,15 @@ def history_window(frames: np.ndarray, t: int, n: int) -> np.ndarray:
     return frames[idx].reshape(-1)
 
 
-def episodes_to_dataset(episodes: list[Episode], obs_history: int, action_chunk: int) -> Dataset:
-    """One pair per step; a chunk running past the end is padded with zero (hold) actions."""
+def episodes_to_dataset(episodes: list[Episode], obs_history: int, action_chunk: int, pad: str = "zero") -> Dataset:
+    """One pair per step; a chunk running past the end is padded with zero actions (`zero`: the
+    hold of a relative action) or with the episode's last action (`edge`: absolute targets)."""
     obs, acts = [], []
     for ep in episodes:
         T = ep.obs.shape[0]
-        padded = np.concatenate([ep.actions, np.zeros((action_chunk, ep.actions.shape[1]))])
+        tail = np.zeros((action_chunk, ep.actions.shape[1])) if pad == "zero" else np.repeat(
+            ep.actions[-1:], action_chunk, axis=0)
+        padded = np.concatenate([ep.actions, tail])
         for t in range(T):
             obs.append(history_window(ep.obs, t, obs_history))
             acts.append(padded[t : t + action_chunk].reshape(-1))

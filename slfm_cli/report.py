@@ -39,6 +39,10 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
             _check_columns(path, kind, df)
             if kind.startswith("avoiding_"):
                 df = _label_avoiding_rows(df, meta, path)
+            elif kind.startswith("pusht_"):
+                from .report_pusht import label_rows
+
+                df = label_rows(df, meta, path)
             found.setdefault(kind, []).append(df)
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
@@ -52,6 +56,10 @@ REQUIRED_COLUMNS = {
     "avoiding_interventions": ("method", "seed", "state_id", "intervention", "handle_a", "handle_b", "route_a",
                                "route_b", "success_a", "success_b", "future_sep_m"),
     "crossing_samples": ("method", "seed", "kind", "handle", "a_x", "a_y"),
+    "pusht_episodes": ("method", "seed", "episode", "reset_seed", "max_coverage", "success", "steps"),
+    "pusht_interventions": ("method", "seed", "state_id", "decision_rule", "decision_step", "decision_state",
+                            "intervention", "handle_a", "handle_b", "side_a", "side_b", "strategy_changed",
+                            "future_sep_px", "block_sep_px", "agent_path", "block_path"),
 }
 
 
@@ -211,6 +219,14 @@ def build_report(dirs: list[Path], out: Path) -> str:
         from .report_protocol import intervention_section
 
         sections.append(intervention_section(tables["avoiding_interventions"], out))
+    if "pusht_episodes" in tables:
+        from .report_pusht import pusht_section
+
+        sections.append(pusht_section(tables["pusht_episodes"]))
+    if "pusht_interventions" in tables:
+        from .report_pusht import pusht_intervention_section
+
+        sections.append(pusht_intervention_section(tables["pusht_interventions"], out))
     if "avoiding_control" in tables:
         from .report_control import control_section
 

@@ -29,8 +29,8 @@ class SweepJob:
     results: Path
     preset: str | None = None
     overrides: tuple[str, ...] = ()  # `--set` items passed to train
-    episodes: int = 480
-    trajectories: bool = True  # avoiding: also write the per-step table
+    episodes: int = 480  # avoiding: 480 rollouts; pusht: 50 test seeds
+    trajectories: bool = True  # avoiding / pusht: also write the per-step table
     intervene_states: int = 0  # 0: no intervention run
     threads: int = 1
     data: Path | None = None
@@ -55,16 +55,16 @@ class SweepJob:
             train += ["--set", item]
         deploy = [*_SLFM, "deploy", "--task", self.task, "--checkpoint", str(self.run_dir), "--out",
                   str(self.results), "--no-progress", *data]
-        if self.task == "avoiding":
+        if self.task in ("avoiding", "pusht"):
             deploy += ["--episodes", str(self.episodes)] + ([] if self.trajectories else ["--no-trajectories"])
-            table = self.results / f"avoiding_episodes-{self.tag}.parquet"
+            table = self.results / f"{self.task}_episodes-{self.tag}.parquet"
         else:
             table = self.results / f"crossing_samples-{self.tag}.parquet"
         out = [(train, None), (deploy, table)]
-        if self.intervene_states and self.task == "avoiding":
+        if self.intervene_states and self.task in ("avoiding", "pusht"):
             out.append(([*_SLFM, "intervene", "--checkpoint", str(self.run_dir), "--out", str(self.results),
                          "--pairs", "all", "--window", "5", "--states", str(self.intervene_states), "--no-progress",
-                         *data], self.results / f"avoiding_interventions-{self.tag}.parquet"))
+                         *data], self.results / f"{self.task}_interventions-{self.tag}.parquet"))
         return out
 
 

@@ -211,6 +211,8 @@ class StepResult:
 class AvoidingEnv:
     """A batch of Avoiding episodes advanced together on one backend; finished episodes stay frozen."""
 
+    POSITION = slice(2, 4)  # the observed TCP inside an observation frame
+
     def __init__(self, n_envs: int, physics=None):
         if physics is None:
             from tasks.avoiding_pointmass import PointMassPhysics
@@ -231,6 +233,10 @@ class AvoidingEnv:
             collision=np.zeros(n, dtype=bool),
             route_digits=np.full((n, 3), UNREACHED, dtype=np.int64),
         )
+
+    def initial_state(self, episodes) -> AvoidingState:
+        """The reset state of a batch of episodes (every Avoiding episode starts alike)."""
+        return self._initial_state(len(episodes))
 
     @property
     def n_envs(self) -> int:

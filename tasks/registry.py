@@ -6,7 +6,8 @@ import importlib
 
 from slfm_cli.config import ConfigError
 
-TASKS = {"crossing": ("tasks.crossing", "CrossingTask"), "avoiding": ("tasks.avoiding_task", "AvoidingTask")}
+TASKS = {"crossing": ("tasks.crossing", "CrossingTask"), "avoiding": ("tasks.avoiding_task", "AvoidingTask"),
+         "pusht": ("tasks.pusht_task", "PushTTask")}
 
 
 def get_task(name: str):

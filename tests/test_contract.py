@@ -14,7 +14,8 @@ from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import TASKS, get_task
 
 TINY_DATA = {"crossing": {"data": {"n_samples": 64}},
-             "avoiding": {"data": {"source": "scripted", "n_demos": 24}}}
+             "avoiding": {"data": {"source": "scripted", "n_demos": 24}},
+             "pusht": {"data": {"source": "scripted", "n_demos": 3}}}
 TINY_MODEL = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
               "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
               "data": {"source": "scripted", "n_demos": 24}}
@@ -26,7 +27,7 @@ def tiny_cfg(name: str, seed: int = 0, method: str = "slfm") -> RunConfig:
 
 
 def test_registry_is_complete():
-    assert set(TASKS) == {"crossing", "avoiding"}
+    assert set(TASKS) == {"crossing", "avoiding", "pusht"}
     for name in TASKS:
         task = get_task(name)
         assert task.name == name

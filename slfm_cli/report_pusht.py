@@ -1,0 +1,190 @@
+"""PushT sections of the report: mean max coverage beside the paper's, the contact-strategy
+protocol (two-level bootstrap as on Avoiding) and the branch figure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .report_protocol import interval
+from .tables import save_figure
+
+# The paper's PushT column (mean max coverage)
+PAPER_PUSHT = {"fm": 0.801, "cpd": 0.814, "mm-fm": 0.279, "modal-coupling": 0.839, "z-field": 0.833, "slfm": 0.852}
+ORDER = ["fm", "cpd", "mm-fm", "modal-coupling", "z-field", "slfm-nolift", "slfm"]
+KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_noise", "same_noise", "same_handle"]
+
+
+def recipe_of(config: dict) -> str:
+    """'PRESET, N epochs': the preset whose values the stored config carries apart from the epoch
+    count ('custom' for none), and the epochs it trained for."""
+    import dataclasses
+    import json
+
+    from tasks.pusht_task import PushTTask
+
+    from .config import PRESETS, ConfigError, build
+
+    def values(d):
+        return {s: {k: v for k, v in d.get(s, {}).items() if k not in ("device", "threads", "epochs")}
+                for s in ("model", "loss", "train")}
+
+    stored = json.loads(json.dumps(values(config)))
+    name = "custom"
+    for candidate in (None, *PRESETS):
+        try:
+            cfg = build("pusht", config.get("method", "slfm"), 0, PushTTask().defaults(), candidate)
+        except ConfigError:
+            continue
+        if values(json.loads(json.dumps(dataclasses.asdict(cfg)))) == stored:
+            name = candidate or "default"
+            break
+    return f"{name}, {int(config.get('train', {}).get('epochs', 0))} epochs"
+
+
+def label_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
+    """The training recipe of every PushT row (from the table's stored config)."""
+    from .tables import TableError
+
+    config = meta.get("config") or {}
+    if not isinstance(config, dict) or not all(isinstance(config.get(s, {}), dict)
+                                               for s in ("model", "loss", "train")):
+        raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
+    try:
+        recipe = recipe_of(config)
+    except (TypeError, ValueError, AttributeError, KeyError):
+        raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
+    return df.assign(recipe=recipe)
+
+
+def _ordered(methods) -> list[str]:
+    return sorted(set(methods), key=lambda m: (ORDER.index(m) if m in ORDER else 99, m))
+
+
+def _spread(v: np.ndarray) -> str:
+    return f"{v.mean():.3f}" if len(v) == 1 else f"{v.mean():.3f} ± {v.std(ddof=1):.3f}"
+
+
+def pusht_section(episodes: pd.DataFrame) -> str:
+    """One row per method x training recipe: mean over seeds of the per-seed mean max coverage."""
+    per_seed = (episodes.groupby(["method", "recipe", "seed"])
+                .agg(coverage=("max_coverage", "mean"), success=("success", "mean"), n=("episode", "size"),
+                     first_seed=("reset_seed", "min"))
+                .reset_index())
+    lines = ["## PushT (gym-pusht, Diffusion Policy's human demonstrations)", "",
+             "Mean max coverage: per test episode the maximum over its 300 steps of min(coverage / 0.95, 1), "
+             "averaged over the episodes of a seed (test reset seeds from 100000), then mean ± s.d. over training "
+             "seeds (per-seed values beside). Success: coverage > 0.95. Recipe: the training preset and epochs "
+             "(the paper's own PushT recipe is not given; its appendix lists the Avoiding one). Paper: its PushT "
+             "column.", "",
+             "| Method | Recipe | Seeds | Episodes / seed | Mean max coverage | Per seed | Success | Paper |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (method, recipe), g in sorted(per_seed.groupby(["method", "recipe"]),
+                                      key=lambda item: (_ordered(per_seed.method).index(item[0][0]), item[0][1])):
+        paper = PAPER_PUSHT.get(method)
+        values = ", ".join(f"{v:.3f}" for v in g.sort_values("seed").coverage)
+        lines.append(f"| {method} | {recipe} | {len(g)} | {int(g.n.min())} | {_spread(g.coverage.to_numpy())} | "
+                     f"{values} | {_spread(g.success.to_numpy())} | {'n/a' if paper is None else f'{paper:.3f}'} |")
+    return "\n".join(lines)
+
+
+def pusht_intervention_section(pairs: pd.DataFrame, out: Path) -> str:
+    df = pairs.copy()
+    df["strategy_changed"] = df.strategy_changed.astype(float)
+    df["both_contact"] = ((df.side_a != "none") & (df.side_b != "none")).astype(float)
+    df["both_contact_change"] = df.both_contact * df.strategy_changed
+    df["cluster"] = df.seed.astype(str) + "/" + df.state_id.astype(str)
+    lines = ["## PushT same-prefix protocol: contact strategy", "",
+             "Decision call: the first policy call with the agent within the rule's distance of the T's outline "
+             "and no contact yet. Strategy: the side of the T a branch touches first (cap, left, right, foot; none "
+             "= never). Strategy changed: the two branches of a pair first touch different sides (one touching and "
+             "one not counts); Both touch: the same among the pairs whose branches both touch. Mean [95% two-level "
+             "bootstrap: seeds, then states]; per-seed means beside. "
+             "States: distinct decision states. The paper shows PushT branches as figures only (no numbers).", "",
+             "| Method | Rule | Intervention | Seeds | Pairs | States | Median decision step | Strategy changed | "
+             "Per seed | Both touch: changed | Agent sep. (px) | Block sep. (px) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (method, rule, kind), g in sorted(df.groupby(["method", "decision_rule", "intervention"]),
+                                          key=lambda it: (_ordered(df.method).index(it[0][0]), it[0][1],
+                                                          KIND_ORDER.index(it[0][2]) if it[0][2] in KIND_ORDER
+                                                          else 99)):
+        seeds, clusters = g.seed.to_numpy(), g.cluster.to_numpy()
+        purpose = f"pusht/{method}/{rule}/{kind}"
+        lo, hi = interval(g.strategy_changed.to_numpy(), seeds, clusters, purpose + "/changed")
+        per = ", ".join(f"{v:.3f}" for v in g.groupby("seed").strategy_changed.mean())
+        both = g[g.both_contact > 0]
+        both_text = (f"{both.strategy_changed.mean():.3f} (n={len(both)})" if len(both) else "n/a")
+        lines.append(f"| {method} | {rule} | {kind} | {g.seed.nunique()} | {len(g)} | "
+                     f"{g.decision_state.nunique()} | {g.decision_step.median():.0f} | "
+                     f"{g.strategy_changed.mean():.3f} [{lo:.3f}, {hi:.3f}] | {per} | {both_text} | "
+                     f"{g.future_sep_px.mean():.1f} | {g.block_sep_px.mean():.1f} |")
+    figure = out / "pusht_branches.png"
+    if branch_figure(pairs, figure):
+        lines += ["", "Branches from matched states (first seed of each method; colour = forced handle or noise "
+                  "branch; the 80 env steps after the decision: solid = agent path, dotted = block centre, dashed T = "
+                  "the block after them, "
+                  "black T = the block at the decision, grey = goal; dot = the agent one step after the decision)."
+                  , "",
+                  f"![PushT branches]({figure.name})"]
+    return "\n".join(lines)
+
+
+def branch_figure(pairs: pd.DataFrame, target: Path, n_states: int = 4, horizon: int = 80) -> bool:
+    """A grid: rows = methods, columns = the first matched states, every branch of each state over
+    the `horizon` env steps after the decision (where the contact strategy plays out)."""
+    controls = pairs[pairs.intervention.isin(["same_handle", "same_noise"]) & pairs.agent_path.notna()]
+    if controls.empty:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tasks.pusht import T_OUTLINE
+
+    methods = _ordered(controls.method)
+    fig, axes = plt.subplots(len(methods), n_states, figsize=(3.2 * n_states, 3.2 * len(methods)), squeeze=False)
+    colours = plt.get_cmap("tab10")
+
+    def outline(x, y, angle):
+        c, s = np.cos(angle), np.sin(angle)
+        pts = T_OUTLINE @ np.array([[c, s], [-s, c]]) + [x, y]
+        return np.vstack([pts, pts[:1]])
+
+    goal = outline(256.0, 256.0, np.pi / 4)
+    for r, method in enumerate(methods):
+        g = controls[controls.method == method]
+        g = g[g.seed == g.seed.min()]
+        state_ids = sorted(g.state_id.unique())[:n_states]
+        for c, state_id in enumerate(state_ids):
+            ax = axes[r, c]
+            ax.fill(goal[:, 0], goal[:, 1], color="0.88", lw=0)
+            first = True
+            for row in g[g.state_id == state_id].itertuples():
+                agent = np.asarray(row.agent_path, dtype=float).reshape(-1, 2)[:horizon]
+                block = np.asarray(row.block_path, dtype=float).reshape(-1, 3)[:horizon]
+                if not len(agent):
+                    continue
+                if first:  # the block at the decision (one step after it, identical in every branch)
+                    start = outline(*block[0])
+                    ax.plot(start[:, 0], start[:, 1], color="k", lw=0.8)
+                    first = False
+                colour = colours(int(row.handle_a) % 10)
+                ax.plot(agent[:, 0], agent[:, 1], color=colour, lw=1.0, label=f"{row.handle_a}: {row.side_a}")
+                ax.plot(block[:, 0], block[:, 1], color=colour, lw=0.8, ls=":")
+                end = outline(*block[-1])
+                ax.plot(end[:, 0], end[:, 1], color=colour, lw=0.8, ls="--")
+                ax.scatter(agent[:1, 0], agent[:1, 1], color="k", s=10, zorder=3)
+            ax.set_xlim(0, 512)
+            ax.set_ylim(512, 0)  # image coordinates, as gym-pusht renders
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{method} s{int(g.seed.min())}, state {state_id}", fontsize=8)
+            ax.legend(fontsize=6, loc="lower right", title="branch: first side", title_fontsize=6)
+        for c in range(len(state_ids), n_states):
+            axes[r, c].set_visible(False)
+    save_figure(fig, target)
+    return True
