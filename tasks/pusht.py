@@ -17,6 +17,7 @@ Action: the agent's absolute target position (pixels).
 Metric (as Diffusion Policy reports it): reward_t = min(coverage_t / 0.95, 1), coverage the
 fraction of the goal T's area the block covers; an episode's score is its maximum reward over
 at most 300 env steps; success = coverage > 0.95, which ends the episode (its score is then 1).
+The coverage is gym-pusht's quantity computed reproducibly here (`coverage`, see there).
 Test episodes e = 0, 1, ... reset with seed TEST_SEED + e (DP's test seeds 100000-100049).
 
 Contact strategy (the intervention label): the side of the T the agent first touches, judged
@@ -35,6 +36,7 @@ and the commanded targets applied so far; restore rebuilds a simulator by replay
 from __future__ import annotations
 
 import itertools
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
@@ -59,6 +61,61 @@ T_OUTLINE = np.array([[-60, 0], [60, 0], [60, 30], [15, 30], [15, 120], [-15, 12
 SIDES = ("cap", "right", "foot", "left")
 _EDGE_SIDE = np.array([0, 1, 1, 1, 2, 3, 3, 3])  # outline edge -> index into SIDES
 NO_CONTACT = -1
+
+
+GOAL_POSE = (256.0, 256.0, math.pi / 4)  # gym-pusht's goal: x, y, angle
+# The T as gym-pusht builds it: two rectangles (block frame) that share the edge y = 30
+T_RECTANGLES = (np.array([[-60.0, 30.0], [60.0, 30.0], [60.0, 0.0], [-60.0, 0.0]]),
+                np.array([[-15.0, 30.0], [-15.0, 120.0], [15.0, 120.0], [15.0, 30.0]]))
+T_AREA = 120.0 * 30.0 + 30.0 * 90.0
+
+
+def _polygon_area(points: list[tuple[float, float]]) -> float:
+    """Shoelace area of a polygon (vertices in order), positive for counter-clockwise."""
+    n = len(points)
+    return 0.5 * math.fsum(points[i][0] * points[(i + 1) % n][1] - points[(i + 1) % n][0] * points[i][1]
+                           for i in range(n))
+
+
+def _clip(subject: list[tuple[float, float]], clipper: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Sutherland-Hodgman: the part of a polygon inside a convex counter-clockwise polygon."""
+    out = subject
+    for i in range(len(clipper)):
+        (ax, ay), (bx, by) = clipper[i], clipper[(i + 1) % len(clipper)]
+        inp, out = out, []
+        if not inp:
+            break
+        side = [(bx - ax) * (py - ay) - (by - ay) * (px - ax) for px, py in inp]
+        for j in range(len(inp)):
+            p, q, sp, sq = inp[j], inp[(j + 1) % len(inp)], side[j], side[(j + 1) % len(inp)]
+            if sp >= 0:
+                out.append(p)
+            if (sp >= 0) != (sq >= 0):
+                t = sp / (sp - sq)
+                out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
+    return out
+
+
+def _world_rectangles(x: float, y: float, angle: float) -> list[list[tuple[float, float]]]:
+    c, s = math.cos(angle), math.sin(angle)
+    rects = []
+    for rect in T_RECTANGLES:
+        pts = [(x + c * px - s * py, y + s * px + c * py) for px, py in rect]
+        rects.append(pts if _polygon_area(pts) > 0 else pts[::-1])
+    return rects
+
+
+def coverage(block: np.ndarray) -> float:
+    """Fraction of the goal T's area the block at pose (x, y, angle) covers.
+
+    gym-pusht computes the same quantity with shapely, whose overlay is not reproducible in the
+    last bit (measured: the max coverage of an episode changed by 1-2 ulp between identical runs);
+    the T is two convex rectangles, so the area is a sum of four convex clips, computed here in a
+    fixed order of float operations (agrees with shapely to 1e-12)."""
+    goal = _world_rectangles(*GOAL_POSE)
+    blocks = _world_rectangles(float(block[0]), float(block[1]), float(block[2]))
+    area = math.fsum(_polygon_area(_clip(b, g)) if b else 0.0 for b in blocks for g in goal)
+    return area / T_AREA
 
 
 def keypoints(block_xy: np.ndarray, block_angle: np.ndarray) -> np.ndarray:
@@ -212,7 +269,7 @@ class PushTEnv:
             state.sim_id[r] = sid = next(_SIM_IDS)
             self._pool[sid] = sim  # claimed by the restore that starts these episodes
             state.agent[r], state.block[r] = self._pose(sim)
-            state.coverage[r] = sim._get_coverage()
+            state.coverage[r] = coverage(state.block[r])
             state.score[r] = min(state.coverage[r] / SUCCESS_COVERAGE, 1.0)
         side = contact_side(state.agent, state.block[:, :2], state.block[:, 2])
         state.first_contact_step[side >= 0] = 0
@@ -279,14 +336,14 @@ class PushTEnv:
                             "are not finite")
         for r in rows:
             sim = self._pool[int(s.sim_id[r])]
-            _, reward, terminated, _, info = sim.step(targets[r])
+            sim.step(targets[r])
             sim._slfm_steps += 1
             s.targets[r, s.steps[r]] = targets[r]
             s.steps[r] += 1
             s.agent[r], s.block[r] = self._pose(sim)
-            s.coverage[r] = info["coverage"]
-            s.score[r] = max(s.score[r], float(reward))
-            s.success[r] = bool(terminated)
+            s.coverage[r] = coverage(s.block[r])  # gym-pusht's reward and termination, reproducibly
+            s.score[r] = max(s.score[r], min(s.coverage[r] / SUCCESS_COVERAGE, 1.0))
+            s.success[r] = s.coverage[r] > SUCCESS_COVERAGE
         if len(rows):
             side = contact_side(s.agent[rows], s.block[rows, :2], s.block[rows, 2])
             first = (s.first_contact_side[rows] == NO_CONTACT) & (side >= 0)

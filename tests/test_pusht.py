@@ -113,6 +113,26 @@ def test_contact_side_labels_each_face():
     assert SIDES[contact_side(block + [[r, 0.0]], block, turned)[0]] == "cap"
 
 
+def test_coverage_is_gym_pushts_and_reproducible():
+    """Our convex-clip coverage against gym-pusht's shapely one along a trajectory that pushes the
+    block over the goal (measured: within 5e-15); the goal pose covers the goal."""
+    from tasks.pusht import GOAL_POSE, coverage, make_simulator
+
+    sim = make_simulator()
+    sim.reset(options={"reset_to_state": [100, 100, 230, 250, np.pi / 4 + 0.3]})
+    rng = np.random.default_rng(0)
+    seen = []
+    for _ in range(150):
+        sim.step(np.array([256.0, 256.0]) + rng.normal(0, 80, 2))
+        pose = np.array([sim.block.position[0], sim.block.position[1], sim.block.angle])
+        ours = coverage(pose)
+        assert abs(ours - sim._get_coverage()) < 1e-12 and ours == coverage(pose.copy())
+        seen.append(ours)
+    assert max(seen) > 0.3 and min(seen) < max(seen)
+    assert coverage(np.array(GOAL_POSE)) == pytest.approx(1.0, abs=1e-12)
+    assert coverage(np.array([60.0, 60.0, 0.0])) == 0.0
+
+
 def test_scripted_demos_are_deterministic_and_touch_the_block():
     a, b = scripted_pusht_demos(3, 0, steps=40), scripted_pusht_demos(3, 0, steps=40)
     assert all(np.array_equal(x.obs, y.obs) and np.array_equal(x.actions, y.actions) for x, y in zip(a, b,
