@@ -61,7 +61,7 @@ class InterveneConfig:
     n_states: int = 64  # matched states per decision rule (per depth)
     entropy_threshold: float = 0.5  # fraction of ln K
     candidates: int = 0  # free episodes searched for matched states; 0 = 4 * n_states
-    chunk: int = 16  # matched states per resumable part
+    chunk: int = 40  # matched states per resumable part: 40 x 12 branches = a 480-row batch
     seed: int = 0
     decision: str = "band"
     depths: tuple[float, ...] = ()  # decision == "depth": observed y each prefix must reach

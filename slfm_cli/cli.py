@@ -280,7 +280,7 @@ def intervene(
     entropy_threshold: Annotated[float, typer.Option(
         help="Decision call: entropy of pi(.|s) at least this fraction of ln K.")] = 0.5,
     candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
-    chunk: Annotated[int | None, typer.Option(help="Matched states per resumable part (default 16, pusht 10).")
+    chunk: Annotated[int | None, typer.Option(help="Matched states per resumable part (default 40, pusht 10).")
                      ] = None,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     decision: Annotated[str, typer.Option(
@@ -288,6 +288,8 @@ def intervene(
                         ] = "band",
     depths: Annotated[str, typer.Option(help="--decision depth: increasing y values, e.g. -0.25,-0.05,0.2.")] = "",
     min_prefix_calls: Annotated[int, typer.Option(help="Decision call index at least this (any rule).")] = 0,
+    task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task (avoiding | pusht).")
+                    ] = None,
     near: Annotated[float, typer.Option(
         help="pusht: decision call = first call with the agent this close (px) to the T, before any contact.")
                     ] = 60.0,
@@ -299,7 +301,9 @@ def intervene(
     progress: Annotated[bool, typer.Option(help="Show the progress bar.")] = True,
 ) -> None:
     """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
-    if _checkpoint_task(checkpoint) == "pusht":
+    if task is not None and task not in ("avoiding", "pusht"):
+        _fail(f"--task must be avoiding or pusht for intervene, got '{task}'")
+    if (task or _checkpoint_task(checkpoint)) == "pusht":
         avoiding_only = {"--entropy-threshold": entropy_threshold != 0.5, "--decision": decision != "band",
                          "--depths": depths != "", "--backend": backend is not None,
                          "--l3-radius": l3_radius is not None, "--allow-backend-change": allow_backend_change}
@@ -310,7 +314,7 @@ def intervene(
                          10 if chunk is None else chunk, seed, first_seed, min_prefix_calls, progress)
         return
     states = 64 if states is None else states
-    chunk = 16 if chunk is None else chunk
+    chunk = 40 if chunk is None else chunk
     try:
         from slfm_cli import checkpoint as ck_mod
         from slfm_cli.config import ConfigError, check_seed
@@ -329,7 +333,7 @@ def intervene(
         from protocols.intervene import parse_depths
 
         depth_list = parse_depths(depths, decision)
-        ck = ck_mod.load(checkpoint, expect_task="avoiding")
+        ck = ck_mod.load(checkpoint, expect_task=task or "avoiding")
         from protocols.intervene import InterveneConfig, parse_pairs
         from protocols.intervene import intervene as run_intervene
 

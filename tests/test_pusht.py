@@ -275,4 +275,7 @@ def test_intervene_refuses_avoiding_options_and_bad_near(tiny_runs, tmp_path):
     result = runner.invoke(app, ["intervene", "--checkpoint", str(tiny_runs / "slfm"), "--out", str(tmp_path),
                                  "--near", "10"])
     assert result.exit_code == 1 and "--near must lie in (15, 512]" in result.output
+    result = runner.invoke(app, ["intervene", "--task", "avoiding", "--checkpoint", str(tiny_runs / "slfm"),
+                                 "--out", str(tmp_path)])
+    assert result.exit_code == 1 and "trained on task 'pusht', not 'avoiding'" in result.output
     assert not list(tmp_path.glob("*.parquet"))
