@@ -41,7 +41,8 @@ def main() -> None:
         _, timing = intervene(ck, cfg, Path(tmp), "bench", physics, progress=False)
     physics.close()
     per_step = free["total_s"] / free["control_steps"]
-    result = {"backend": physics.name, "decision": args.decision, "depths": args.depths, "chunk": args.chunk, "free_episodes": args.episodes, "free_total_s": free["total_s"],
+    result = {"backend": physics.name, "decision": args.decision, "depths": args.depths, "chunk": args.chunk,
+              "free_episodes": args.episodes, "free_total_s": free["total_s"],
               "free_control_steps": free["control_steps"], "free_s_per_step": per_step,
               **{f"protocol_{k}": v for k, v in timing.items()},
               "free_s_for_branch_steps": per_step * timing["branch_steps"],
