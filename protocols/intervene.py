@@ -25,7 +25,10 @@
    Methods without handles run K noise branches and their exact controls.
 4. Label. Route and success of each branch; `future_sep_m` is the mean distance between
    the two branches' actual positions over the control steps after the decision call,
-   up to the later branch's end, a finished branch holding its final position.
+   up to the later branch's end, a finished branch holding its final position;
+   `first_chunk_gap` is the distance between the two action chunks (flattened, metres of
+   commanded displacement per step) the policy produced at the decision call itself: how far
+   apart the intervention puts the actions before any feedback.
 """
 
 from __future__ import annotations
@@ -183,6 +186,15 @@ def _separation(pos_a: np.ndarray, pos_b: np.ndarray) -> float:
     return float(np.linalg.norm(pad(pos_a) - pad(pos_b), axis=1).mean())
 
 
+def first_chunks(log: CallLog, first_call: np.ndarray) -> np.ndarray:
+    """(rows, chunk * act_dim) the raw action chunk each branch row's policy made at its decision call."""
+    rows, calls, actions = (np.concatenate(x) for x in (log.row, log.call, log.action))
+    at = calls == first_call[rows]
+    out = np.full((len(first_call), actions.shape[1]), np.nan)
+    out[rows[at]] = actions[at]
+    return out
+
+
 def _state_key(history: np.ndarray, commanded: np.ndarray) -> str:
     """A short digest of a decision state's observation history (distinct physical states)."""
     return hashlib.blake2b(np.ascontiguousarray(history).tobytes() + np.ascontiguousarray(commanded).tobytes(),
@@ -210,9 +222,10 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
     else:
         iv = Intervention(first_call=first_call, window=cfg.window, handle=np.full_like(arm, -1),
                           noise_branch=arm + 1)
-    steps = StepLog()
+    steps, calls = StepLog(), CallLog()
     start_steps = branches.env.steps.copy()
-    final = runner.run(branches, intervention=iv, steps_log=steps)
+    final = runner.run(branches, intervention=iv, steps_log=steps, calls_log=calls)
+    chunks = first_chunks(calls, first_call)
     if runner_timing is not None:
         runner_timing["policy_s"] = runner_timing.get("policy_s", 0.0) + runner.policy_s
         runner_timing["env_s"] = runner_timing.get("env_s", 0.0) + runner.env_s
@@ -244,7 +257,8 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
                         "route_a": routes[ra], "route_b": routes[rb],
                         "success_a": bool(final.env.success[ra]), "success_b": bool(final.env.success[rb]),
                         "steps_a": int(final.env.steps[ra]), "steps_b": int(final.env.steps[rb]),
-                        "future_sep_m": _separation(traj[ra], traj[rb])})
+                        "future_sep_m": _separation(traj[ra], traj[rb]),
+                        "first_chunk_gap": float(np.linalg.norm(chunks[ra] - chunks[rb]))})
     return pd.DataFrame(out)
 
 

@@ -13,8 +13,9 @@
    pusht.py: cap, left, right, foot; none if it never touches); `strategy_changed` compares the
    two branches of a pair. Also each branch's max coverage and success, the mean distance
    between the two agents (`future_sep_px`) and between the two blocks (`block_sep_px`) over the
-   env steps after the decision. The exact-control rows (one per state and k) carry the branch's
-   agent path (x, y per step) and block poses (x, y, angle per step) from the decision on, as
+   env steps after the decision, and `first_chunk_gap_px`, the distance between the two target
+   chunks (flattened) the policy produced at the decision call. The exact-control rows (one per
+   state and k) carry the branch's agent path (x, y per step) and block poses (x, y, angle per step) from the decision on, as
    flat float32 lists, for the branch figure.
 """
 
@@ -39,8 +40,8 @@ from tasks.pusht import (
     to_block_frame,
 )
 
-from .intervene import NOISE_CONTROL, _separation, _state_key, intervention_kind, run_protocol
-from .rollout import Intervention, Rollouts, StepLog
+from .intervene import NOISE_CONTROL, _separation, _state_key, first_chunks, intervention_kind, run_protocol
+from .rollout import CallLog, Intervention, Rollouts, StepLog
 
 
 @dataclass(frozen=True)
@@ -136,10 +137,11 @@ def run_chunk(ck: Checkpoint, cfg: PushTInterveneConfig, states: pd.DataFrame,
     else:
         iv = Intervention(first_call=first_call, window=cfg.window, handle=np.full_like(arm, -1),
                           noise_branch=arm + 1)
-    log = StepLog()
+    log, calls = StepLog(), CallLog()
     start_steps = branches.env.steps.copy()
     replayed_before = env.replayed_steps
-    final = runner.run(branches, intervention=iv, steps_log=log)
+    final = runner.run(branches, intervention=iv, steps_log=log, calls_log=calls)
+    chunks = first_chunks(calls, first_call)
     if timing is not None:
         timing["policy_s"] = timing.get("policy_s", 0.0) + runner.policy_s
         timing["env_s"] = timing.get("env_s", 0.0) + runner.env_s
@@ -169,6 +171,7 @@ def run_chunk(ck: Checkpoint, cfg: PushTInterveneConfig, states: pd.DataFrame,
                    "steps_a": int(fe.steps[ra]), "steps_b": int(fe.steps[rb]),
                    "future_sep_px": _separation(agent[ra], agent[rb]),
                    "block_sep_px": _separation(block[ra][:, :2], block[rb][:, :2]),
+                   "first_chunk_gap_px": float(np.linalg.norm(chunks[ra] - chunks[rb])),
                    "agent_path": None, "block_path": None}
             if kind == control:
                 row["agent_path"] = agent[ra].astype(np.float32).reshape(-1).tolist()

@@ -99,8 +99,12 @@ class StepLog:
 
 @dataclass
 class CallLog:
-    """One entry per policy call and row: (episode, call, step, handle, handle entropy, y)."""
+    """One entry per policy call and row: (episode, call, step, handle, handle entropy, position);
+    `row` (the batch row) and `action` (the raw action chunk, flattened) ride along for the
+    protocol's action-gap measure and stay out of `frame()`."""
 
+    row: list[np.ndarray] = field(default_factory=list)
+    action: list[np.ndarray] = field(default_factory=list)
     episode: list[np.ndarray] = field(default_factory=list)
     call: list[np.ndarray] = field(default_factory=list)
     step: list[np.ndarray] = field(default_factory=list)
@@ -177,6 +181,8 @@ class Rollouts:
         state.chunk_pos[rows] = 0
         if calls_log is not None:
             p = out.probs.double().numpy()
+            calls_log.row.append(rows.copy())
+            calls_log.action.append(action.copy())
             calls_log.episode.append(ep.copy())
             calls_log.call.append(call.copy())
             calls_log.step.append(self.env.steps()[rows])

@@ -99,10 +99,12 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
              "physical decision states (distinct observation histories); *Open L1/L2/L3*: share of states whose "
              "route digit was still open at the decision. *Route-change split*: share of pairs whose routes "
              "differ with both succeeding / exactly one failing / both failing. `same_handle_new_noise` holds "
-             "the handle and redraws only the source noise inside the window.", ""]
+             "the handle and redraws only the source noise inside the window. *Chunk gap*: distance between the two "
+             "action chunks the policy produced at the decision call (commanded displacements, flattened; — for "
+             "tables made before it was recorded).", ""]
     header = ["| Method | Intervention | Seeds | Episodes | States | Decision step (median) | Open L1/L2/L3 | Pairs "
               "| Future sep. (m) | Route changed | Both success | Both-succ. route chg. | Route-change split "
-              "| Route changed per seed |", "|" + "---|" * 14]
+              "| Route changed per seed | Chunk gap (mm) |", "|" + "---|" * 15]
     for (backend, radius, preset), block in df.groupby(GROUP, sort=False):
         for rule in _rule_order(block):
             g_rule = block[block.decision_rule == rule]
@@ -134,8 +136,11 @@ def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:
     n_states = g.decision_state.nunique() if "decision_state" in g.columns and g.decision_state.notna().all() \
         else g.cluster.nunique()
     decision = g.drop_duplicates("cluster").decision_step.median()
+    gap = (f"{1e3 * g.first_chunk_gap.mean():.2f}" if "first_chunk_gap" in g.columns and g.first_chunk_gap.notna().all()
+           else "—")
     return (f"| {LABELS.get(method, method)} | {kind} | {g.seed.nunique()} | {g.cluster.nunique()} | {n_states} | "
-            f"{decision:g} | {_open_digits(g)} | {len(g)} | " + " | ".join(cells) + f" | {split} | {per_seed} |")
+            f"{decision:g} | {_open_digits(g)} | {len(g)} | " + " | ".join(cells) + f" | {split} | {per_seed} | "
+            f"{gap} |")
 
 
 def _contrasts(g: pd.DataFrame, where: str) -> list[str]:

@@ -102,10 +102,12 @@ def pusht_intervention_section(pairs: pd.DataFrame, out: Path) -> str:
              "= never). Strategy changed: the two branches of a pair first touch different sides (one touching and "
              "one not counts); Both touch: the same among the pairs whose branches both touch. Mean [95% two-level "
              "bootstrap: seeds, then states]; per-seed means beside. "
-             "States: distinct decision states. The paper shows PushT branches as figures only (no numbers).", "",
+             "States: distinct decision states. Chunk gap: distance between the two target chunks (flattened, px) "
+             "the policy produced at the decision call. The paper shows PushT branches as figures only "
+             "(no numbers).", "",
              "| Method | Rule | Intervention | Seeds | Pairs | States | Median decision step | Strategy changed | "
-             "Per seed | Both touch: changed | Agent sep. (px) | Block sep. (px) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Per seed | Both touch: changed | Agent sep. (px) | Block sep. (px) | Chunk gap (px) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (method, rule, kind), g in sorted(df.groupby(["method", "decision_rule", "intervention"]),
                                           key=lambda it: (_ordered(df.method).index(it[0][0]), it[0][1],
                                                           KIND_ORDER.index(it[0][2]) if it[0][2] in KIND_ORDER
@@ -116,10 +118,11 @@ def pusht_intervention_section(pairs: pd.DataFrame, out: Path) -> str:
         per = ", ".join(f"{v:.3f}" for v in g.groupby("seed").strategy_changed.mean())
         both = g[g.both_contact > 0]
         both_text = (f"{both.strategy_changed.mean():.3f} (n={len(both)})" if len(both) else "n/a")
+        gap = f"{g.first_chunk_gap_px.mean():.1f}" if "first_chunk_gap_px" in g.columns else "—"
         lines.append(f"| {method} | {rule} | {kind} | {g.seed.nunique()} | {len(g)} | "
                      f"{g.decision_state.nunique()} | {g.decision_step.median():.0f} | "
                      f"{g.strategy_changed.mean():.3f} [{lo:.3f}, {hi:.3f}] | {per} | {both_text} | "
-                     f"{g.future_sep_px.mean():.1f} | {g.block_sep_px.mean():.1f} |")
+                     f"{g.future_sep_px.mean():.1f} | {g.block_sep_px.mean():.1f} | {gap} |")
     figure = out / "pusht_branches.png"
     if branch_figure(pairs, figure):
         lines += ["", "Branches from matched states (first seed of each method; colour = forced handle or noise "
