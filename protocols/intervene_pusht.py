@@ -15,8 +15,8 @@
    between the two agents (`future_sep_px`) and between the two blocks (`block_sep_px`) over the
    env steps after the decision, and `first_chunk_gap_px`, the distance between the two target
    chunks (flattened) the policy produced at the decision call. The exact-control rows (one per
-   state and k) carry the branch's agent path (x, y per step) and block poses (x, y, angle per step) from the decision on, as
-   flat float32 lists, for the branch figure.
+   state and k) carry the branch's agent path (x, y per step) and block poses (x, y, angle per
+   step) from the decision on, as flat float32 lists, for the branch figure.
 """
 
 from __future__ import annotations
