@@ -28,7 +28,10 @@
    up to the later branch's end, a finished branch holding its final position;
    `first_chunk_gap` is the distance between the two action chunks (flattened, metres of
    commanded displacement per step) the policy produced at the decision call itself: how far
-   apart the intervention puts the actions before any feedback.
+   apart the intervention puts the actions before any feedback. For the first PATH_STATES
+   states of each rule the exact-control rows (one per handle or noise branch) carry `path`,
+   the branch's observed TCP after every step from the decision on (flat float32 x, y), for the
+   branch figure.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ from tasks.avoiding import AvoidingEnv, route_string
 from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog
 
 BAND = (-0.30, -0.02)
+PATH_STATES = 4  # per rule, the first matched states whose exact-control rows keep the branch's TCP path
 DECISION_RULES = ("band", "depth")
 NOISE_CONTROL = "same_handle_new_noise"
 
@@ -169,6 +173,7 @@ def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics,
     order = {label: r for r, (label, _) in enumerate(rules)}
     table = table.assign(_rule=table.decision_rule.map(order)).sort_values(["_rule", "episode"])
     first = table.groupby("_rule", sort=True).head(cfg.n_states).drop(columns="_rule").reset_index(drop=True)
+    first["rule_rank"] = first.groupby("decision_rule", sort=False).cumcount()
     first.insert(0, "state_id", np.arange(len(first)))
     return first
 
@@ -247,6 +252,7 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
         if handles:
             jobs += [(NOISE_CONTROL, k, k, base + k, base + 2 * K + k) for k in range(K)]
         key = _state_key(prefix.history[s_idx], prefix.env.commanded[s_idx])
+        keep_path = getattr(st, "rule_rank", PATH_STATES) < PATH_STATES
         for kind, ha, hb, ra, rb in jobs:
             out.append({"state_id": st.state_id, "decision_rule": st.decision_rule,
                         "decision_depth": st.decision_depth, "episode": st.episode,
@@ -258,7 +264,9 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
                         "success_a": bool(final.env.success[ra]), "success_b": bool(final.env.success[rb]),
                         "steps_a": int(final.env.steps[ra]), "steps_b": int(final.env.steps[rb]),
                         "future_sep_m": _separation(traj[ra], traj[rb]),
-                        "first_chunk_gap": float(np.linalg.norm(chunks[ra] - chunks[rb]))})
+                        "first_chunk_gap": float(np.linalg.norm(chunks[ra] - chunks[rb])),
+                        "path": (traj[ra].astype(np.float32).reshape(-1).tolist()
+                                 if keep_path and kind == control else None)})
     return pd.DataFrame(out)
 
 

@@ -118,7 +118,56 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
         figure = out / "intervention_depth.png"
         depth_figure(df[df.decision_rule.str.startswith("depth")], figure)
         lines += [f"![route change against decision depth]({figure.name})", ""]
+    if out is not None and "path" in df.columns and df.path.notna().any():
+        figure = out / "intervention_branches.png"
+        branch_figure(df, figure)
+        lines += ["Branches from one matched state per decision rule (the first with stored paths; first seed of "
+                  "each method): the TCP after every step from the decision on, coloured by forced handle (FM: "
+                  "noise branch); black dot = the TCP one step after the decision; grey = obstacles.", "",
+                  f"![branches per decision rule]({figure.name})", ""]
     return "\n".join(lines)
+
+
+def branch_figure(df: pd.DataFrame, target: Path) -> None:
+    """Rows = methods, columns = decision rules: every branch of one matched state."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tasks.avoiding import SUCCESS_Y, obstacle_table
+
+    paths = df[df.path.notna()]
+    methods = [m for m in METHOD_ORDER if m in set(paths.method)]
+    rules = [r for r in _rule_order(paths)]
+    fig, axes = plt.subplots(len(methods), len(rules), figsize=(2.6 * len(rules), 3.0 * len(methods)),
+                             squeeze=False)
+    colours = plt.get_cmap("tab10")
+    radius = float(paths.l3_radius.iloc[0]) if "l3_radius" in paths.columns else 0.025
+    for r, method in enumerate(methods):
+        for c, rule in enumerate(rules):
+            ax = axes[r, c]
+            g = paths[(paths.method == method) & (paths.decision_rule == rule)]
+            for _, x, y, rad, _ in obstacle_table(radius):
+                ax.add_patch(plt.Circle((x, y), rad, color="0.8"))
+            ax.axhline(SUCCESS_Y, color="0.7", lw=0.8, ls="--")
+            if not g.empty:
+                g = g[g.seed == g.seed.min()]
+                g = g[g.state_id == g.state_id.min()]
+                for row in g.itertuples():
+                    p = np.asarray(row.path, dtype=float).reshape(-1, 2)
+                    if len(p):
+                        ax.plot(p[:, 0], p[:, 1], color=colours(int(row.handle_a) % 10), lw=1.0,
+                                label=f"{row.handle_a}: {row.route_a}")
+                ax.scatter([g.path.iloc[0][0]], [g.path.iloc[0][1]], color="k", s=10, zorder=3)
+                ax.legend(fontsize=5, loc="lower right")
+            ax.set_xlim(0.25, 0.75)
+            ax.set_ylim(-0.32, 0.42)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(f"{LABELS.get(method, method)}, {rule}", fontsize=7)
+    save_figure(fig, target)
 
 
 def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:

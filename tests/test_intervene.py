@@ -354,6 +354,20 @@ def test_depth_rule_finds_prefixes_past_each_depth(cks, physics, tmp_path):
     assert (first[-0.2] >= first[-0.25]).all()
     control = table[table.intervention == "same_handle"]
     assert (control.future_sep_m == 0.0).all() and (control.route_a == control.route_b).all()
+    # the exact controls of each rule's first PATH_STATES states carry the branch's path from the decision on
+    with_path = control[control.path.notna()]
+    assert len(with_path) == 2 * min(4, iv_mod.PATH_STATES) * 4
+    for row in with_path.itertuples():
+        assert len(row.path) == 2 * (row.steps_a - row.decision_step)
+    assert table[table.intervention != "same_handle"].path.isna().all()
+    # the chunk gap is 0 exactly when the two branches' first chunks coincide
+    assert (control.first_chunk_gap == 0).all()
+    assert (table[table.intervention == "change_handle"].first_chunk_gap > 0).all()
+    from slfm_cli.report_protocol import intervention_section
+
+    text = intervention_section(table.assign(backend="pointmass", l3_radius=0.025, preset="custom",
+                                             execute_steps=4), tmp_path)
+    assert (tmp_path / "intervention_branches.png").exists() and "Chunk gap (mm)" in text
 
 
 def test_min_prefix_calls_delays_the_band_decision(cks, physics, tmp_path):
