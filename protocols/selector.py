@@ -1,0 +1,134 @@
+"""The handle-selection problem as a reinforcement-learning environment (closed-loop route control).
+
+With the policy frozen, a selector chooses the handle for the next `every` policy calls, `slots`
+times from the start; after the last slot the policy samples freely to the episode's end. The
+reward is 1 when the episode ends successfully on the target route, else 0 (given at the end).
+
+`SelectorBatch` holds N such episodes advancing together on one Avoiding batch environment
+(one batched policy call per chunk boundary, as in deployment); `HandleSelectorEnv` is the
+gymnasium.Env of one episode on top of it, for any RL library. Observation: the policy's own
+state (its normalised observation history, the numbers the policy network reads) followed by
+the target route one-hot (24) and the slot index one-hot (`slots`). Action: Discrete(K), the
+handle. Streams stay keyed by (seed, episode, call, purpose): an episode's free sampling,
+noise and outcome depend only on its stream episode id and the chosen handles, so a selector
+evaluated twice on the same episodes gets the same rollouts, and the stream episode ids of
+training and evaluation can be kept apart exactly as `slfm control` keeps fit and test apart.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from slfm_cli import rng
+from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.config import ConfigError
+from tasks.avoiding import AvoidingEnv, route_string
+
+from .control import ALL_ROUTES
+from .rollout import Intervention, Rollouts
+
+
+class SelectorBatch:
+    """N selector episodes on one batch environment; every row decides at the same slots."""
+
+    def __init__(self, ck: Checkpoint, physics, seed: int, every: int = 5, slots: int = 4,
+                 targets: tuple[str, ...] = ALL_ROUTES):
+        if not ck.policy.has_handles:
+            raise ConfigError(f"method '{ck.cfg.method}' has no handles to select")
+        if every < 1 or slots < 1:
+            raise ConfigError("every and slots must be >= 1")
+        self.ck, self.physics, self.seed, self.every, self.slots = ck, physics, seed, every, slots
+        self.targets = tuple(targets)
+        self.n_handles = ck.policy.n_handles
+        self.obs_size = ck.obs_norm.mean.shape[0]  # obs_history x obs_dim, as the policy reads it
+        self.size = self.obs_size + len(ALL_ROUTES) + slots
+
+    def observe(self, state, target_index: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        obs = self.ck.obs_norm.encode(state.history.reshape(len(state.history), -1))
+        route = np.zeros((len(obs), len(ALL_ROUTES)))
+        route[np.arange(len(obs)), [ALL_ROUTES.index(self.targets[i]) for i in target_index]] = 1.0
+        slots = np.zeros((len(obs), self.slots))
+        slots[np.arange(len(obs)), np.minimum(slot, self.slots - 1)] = 1.0
+        return np.concatenate([obs, route, slots], axis=1).astype(np.float32)
+
+    def target_of(self, episodes: np.ndarray) -> np.ndarray:
+        """The target drawn for each stream episode (a named stream, independent of the policy's)."""
+        u = rng.uniform(self.seed, np.asarray(episodes), 0, "selector/target", 1)[:, 0]
+        return np.minimum((u * len(self.targets)).astype(np.int64), len(self.targets) - 1)
+
+    def reset(self, episodes: np.ndarray, targets: np.ndarray | None = None):
+        """Fresh episodes at the start, paused before their first policy call; returns (runner, state,
+        target indices)."""
+        episodes = np.asarray(episodes, dtype=np.int64)
+        runner = Rollouts(self.ck, self.seed, AvoidingEnv(len(episodes), self.physics))
+        state = runner.initial(episodes)
+        return runner, state, self.target_of(episodes) if targets is None else np.asarray(targets)
+
+    def advance(self, runner: Rollouts, state, handles: np.ndarray, slot: np.ndarray):
+        """Force `handles` for the next `every` calls of every live row; rows past their last slot
+        run freely to the end. Returns the new state."""
+        start = state.calls.copy()
+        last = slot >= self.slots - 1
+        iv = Intervention(first_call=start, window=self.every, handle=np.asarray(handles, dtype=np.int64),
+                          noise_branch=np.zeros(len(start), dtype=np.int64))
+        stop = np.where(last, np.iinfo(np.int64).max, start + self.every)
+        return runner.run(state, intervention=iv, stop_at_call=stop)
+
+    def outcome(self, state, target_index: np.ndarray) -> tuple[np.ndarray, list[str]]:
+        routes = [route_string(d) for d in state.env.route_digits]
+        hit = np.array([r == self.targets[t] for r, t in zip(routes, target_index, strict=True)])
+        return (hit & state.env.success).astype(np.float64), routes
+
+
+class HandleSelectorEnv(gym.Env):
+    """gymnasium.Env of one selector episode. Stream episode ids run through [episodes[0],
+    episodes[1]) and wrap around (reset(seed=s) restarts them at episodes[0] + s), or are given
+    by reset(options={"episode": e, "target": "012"}); the target is the one drawn for the
+    episode unless given."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, ck: Checkpoint, physics, seed: int = 0, every: int = 5, slots: int = 4,
+                 targets: tuple[str, ...] = ALL_ROUTES, episodes: tuple[int, int] = (0, 1_000_000)):
+        super().__init__()
+        if not 0 <= episodes[0] < episodes[1]:
+            raise ConfigError(f"episodes must be a range [A, B) with 0 <= A < B, got {episodes}")
+        self.batch = SelectorBatch(ck, physics, seed, every, slots, targets)
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.batch.size,), np.float32)
+        self.action_space = gym.spaces.Discrete(self.batch.n_handles)
+        self.episodes = episodes
+        self._next = episodes[0]
+        self._runner = self._state = None
+
+    def reset(self, *, seed=None, options=None):
+        # an episode's streams come from its stream episode id: reset(seed=s) restarts the ids at
+        # episodes[0] + s (mod the range), so a seeded reset replays the same episode
+        super().reset(seed=seed)
+        if seed is not None:
+            self._next = self.episodes[0] + int(seed) % (self.episodes[1] - self.episodes[0])
+        options = options or {}
+        episode = int(options.get("episode", self._next))
+        self._next = episode + 1 if episode + 1 < self.episodes[1] else self.episodes[0]
+        target = options.get("target")
+        targets = None if target is None else np.array([self.batch.targets.index(target)])
+        self._runner, self._state, self._target = self.batch.reset(np.array([episode]), targets)
+        self._slot = np.zeros(1, dtype=np.int64)
+        info = {"episode": episode, "target": self.batch.targets[int(self._target[0])]}
+        return self.batch.observe(self._state, self._target, self._slot)[0], info
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() first")
+        if not 0 <= int(action) < self.batch.n_handles:
+            raise ValueError(f"action must be a handle in [0, {self.batch.n_handles})")
+        self._state = self.batch.advance(self._runner, self._state, np.array([int(action)]), self._slot)
+        self._slot += 1
+        done = bool(self._state.env.done[0])
+        reward = 0.0
+        info: dict = {}
+        if done:
+            reward_arr, routes = self.batch.outcome(self._state, self._target)
+            reward = float(reward_arr[0])
+            info = {"route": routes[0], "success": bool(self._state.env.success[0])}
+        return self.batch.observe(self._state, self._target, self._slot)[0], reward, done, False, info

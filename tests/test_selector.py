@@ -1,0 +1,95 @@
+"""The handle-selection problem as a gymnasium environment (protocols/selector.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protocols.control import rollout_schedules
+from protocols.selector import HandleSelectorEnv, SelectorBatch
+from slfm_cli import checkpoint
+from slfm_cli.config import ConfigError, build
+from slfm_cli.train import train
+from tasks.avoiding_pointmass import PointMassPhysics
+from tasks.registry import get_task
+
+TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
+        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
+        "data": {"source": "scripted", "n_demos": 24}}
+
+
+@pytest.fixture(scope="module")
+def cks(tmp_path_factory):
+    root = tmp_path_factory.mktemp("selector")
+    task = get_task("avoiding")
+    out = {}
+    for method in ("slfm", "fm"):
+        cfg = task.resolve(build("avoiding", method, 0, task.defaults(), overrides=TINY), None)
+        train(cfg, task.dataset(cfg, None), root / method, progress=False)
+        out[method] = checkpoint.load(root / method)
+    return out
+
+
+@pytest.fixture(scope="module")
+def physics():
+    physics = PointMassPhysics(nthread=2)
+    yield physics
+    physics.close()
+
+
+def play(env, episode, actions, target=None):
+    obs, info = env.reset(options={"episode": episode, **({"target": target} if target else {})})
+    trace, reward, done, i = [obs], 0.0, False, 0
+    while not done:
+        obs, reward, done, _, step_info = env.step(actions[min(i, len(actions) - 1)])
+        trace.append(obs)
+        i += 1
+    return np.stack(trace), reward, {**info, **step_info}, i
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
+def test_passes_gymnasiums_env_checker(cks, physics):
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(HandleSelectorEnv(cks["slfm"], physics), skip_render_check=True)
+
+
+def test_a_played_schedule_is_the_open_loop_schedule(cks, physics):
+    """Choosing handles slot by slot gives exactly the rollout `slfm control` scores for that schedule."""
+    env = HandleSelectorEnv(cks["slfm"], physics, every=2, slots=3)
+    for episode, schedule in ((3, [0, 2, 1]), (8, [3, 3, 0]), (11, [1, 0, 2])):
+        _, reward, info, decisions = play(env, episode, schedule, target="012")
+        ref = rollout_schedules(cks["slfm"], physics, 0, np.array([schedule]), np.array([episode]), every=2)
+        assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
+        assert reward == float(ref.route[0] == "012" and ref.success[0])
+        assert 1 <= decisions <= 3
+
+
+def test_same_episode_and_actions_give_the_same_trace(cks, physics):
+    env = HandleSelectorEnv(cks["slfm"], physics)
+    a = play(env, 5, [1, 2, 3, 0])
+    b = play(env, 5, [1, 2, 3, 0])
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1:3] == b[1:3]
+    c = play(env, 5, [0, 0, 0, 0])
+    assert c[0].shape[1] == a[0].shape[1] and not np.array_equal(a[0][-1], c[0][-1])
+
+
+def test_observation_holds_the_policy_state_target_and_slot(cks, physics):
+    env = HandleSelectorEnv(cks["slfm"], physics, targets=("012", "101"))
+    obs, info = env.reset(options={"episode": 0, "target": "101"})
+    batch = env.batch
+    route = obs[batch.obs_size:batch.obs_size + 24]
+    assert route.sum() == 1 and np.flatnonzero(route)[0] == 12 + 0 * 4 + 1  # route index of "101"
+    assert obs[batch.obs_size + 24:].tolist() == [1, 0, 0, 0] and info["target"] == "101"
+    # drawn targets come from their own stream: the same episode always draws the same target
+    assert env.reset(options={"episode": 7})[1]["target"] == env.reset(options={"episode": 7})[1]["target"]
+
+
+def test_refuses_methods_without_handles_and_bad_actions(cks, physics):
+    with pytest.raises(ConfigError, match="no handles"):
+        SelectorBatch(cks["fm"], physics, 0)
+    env = HandleSelectorEnv(cks["slfm"], physics)
+    env.reset(options={"episode": 0})
+    with pytest.raises(ValueError, match="action must be a handle"):
+        env.step(4)
