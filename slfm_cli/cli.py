@@ -461,8 +461,13 @@ def control(
     every: Annotated[int, typer.Option(help="Policy calls per handle slot.")] = 5,
     slots: Annotated[int, typer.Option(help="Handle slots from the start (free sampling after them).")] = 4,
     search: Annotated[str | None, typer.Option(
-        help="exhaustive | cem (default exhaustive; methods without handles take none: free baseline only).")
+        help="exhaustive | cem | ppo (default exhaustive; methods without handles take none: free baseline "
+             "only; ppo: a closed-loop selector warm-started from --warm-start's elites, needs slfm[rl]).")
                       ] = None,
+    warm_start: Annotated[str, typer.Option(help="ppo: the open-loop search whose elites start it.")
+                          ] = "exhaustive",
+    ppo_steps: Annotated[int, typer.Option(help="ppo: selector decisions to train on.")] = 20_000,
+    ppo_envs: Annotated[int, typer.Option(help="ppo: selector episodes advancing together.")] = 32,
     fit_episodes: Annotated[str, typer.Option(help="Stream episodes the schedules are chosen on, A-B.")] = "0-15",
     test_episodes: Annotated[str, typer.Option(help="Held-out stream episodes, C-D (at least 32).")] = "1000-1031",
     population: Annotated[int, typer.Option(help="cem: schedules per target and iteration.")] = 32,
@@ -484,8 +489,12 @@ def control(
 
         if not 1 <= every <= 250 or not 1 <= slots <= 50:
             raise ConfigError("--every must lie in [1, 250] and --slots in [1, 50]")
-        if search is not None and search not in SEARCHES:
-            raise ConfigError(f"--search must be one of {', '.join(SEARCHES)}, got '{search}'")
+        if search is not None and search not in (*SEARCHES, "ppo"):
+            raise ConfigError(f"--search must be one of {', '.join(SEARCHES)}, ppo, got '{search}'")
+        if warm_start not in SEARCHES:
+            raise ConfigError(f"--warm-start must be one of {', '.join(SEARCHES)}, got '{warm_start}'")
+        if not (1 <= ppo_envs <= 4096 and ppo_envs <= ppo_steps <= 10_000_000):
+            raise ConfigError("need 1 <= --ppo-envs <= 4096 and --ppo-envs <= --ppo-steps <= 10000000")
         if not (1 <= elites <= population <= 4096 and 1 <= iterations <= 100):
             raise ConfigError("need 1 <= --elites <= --population <= 4096 and 1 <= --iterations <= 100")
         fit, test = parse_range(fit_episodes, "--fit-episodes"), parse_range(test_episodes, "--test-episodes")
@@ -498,13 +507,22 @@ def control(
             raise ConfigError(f"method '{ck.cfg.method}' has no handles: --search does not apply (omit it for the "
                               "free-sampling baseline)")
         eval_seed = ck.cfg.seed if seed is None else check_seed(seed, "--seed")
-        cfg = ControlConfig(targets=route_list, every=every, slots=slots, search=search or "exhaustive",
+        cfg = ControlConfig(targets=route_list, every=every, slots=slots,
+                            search=warm_start if search == "ppo" else search or "exhaustive",
                             fit_episodes=fit, test_episodes=test, population=population, elites=elites,
                             iterations=iterations, seed=eval_seed)
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
             out = _output_dir(out, "--out")
-            table = run_control(ck, cfg, physics) if ck.policy.has_handles else free_baseline(ck, cfg, physics)
+            extra = {"control": cfg.to_dict(), "checkpoint": str(checkpoint)}
+            if search == "ppo":
+                from protocols.selector_ppo import PPOConfig, train_selector
+
+                ppo = PPOConfig(timesteps=ppo_steps, n_envs=ppo_envs)
+                table, _, timing = train_selector(ck, cfg, ppo, physics, warm_start)
+                extra.update(ppo=ppo.to_dict(), timing=timing)
+            else:
+                table = run_control(ck, cfg, physics) if ck.policy.has_handles else free_baseline(ck, cfg, physics)
         finally:
             physics.close()
         table.insert(0, "l3_radius", physics.l3_radius)
@@ -512,8 +530,9 @@ def control(
         table.insert(0, "seed", ck.cfg.seed)
         table.insert(0, "method", ck.cfg.method)
         tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}") + suffix
+        tag += "-ppo" if search == "ppo" else ""
         target = write_table(table, out / f"avoiding_control-{tag}.parquet", "avoiding_control", ck.cfg.to_dict(),
-                             {"control": cfg.to_dict(), "checkpoint": str(checkpoint)})
+                             extra)
     except _known_errors() as exc:
         _fail(str(exc))
     reached = (table.test_success >= 0.5).sum() if "test_success" in table else 0

@@ -93,3 +93,34 @@ def test_refuses_methods_without_handles_and_bad_actions(cks, physics):
     env.reset(options={"episode": 0})
     with pytest.raises(ValueError, match="action must be a handle"):
         env.step(4)
+
+
+def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="the PPO selector needs the optional extra slfm[rl]")
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+    from slfm_cli.tables import read_table
+
+    runner = CliRunner()
+    run = tmp_path / "run"
+    sets = [f"--set={k}" for k in ("data.source=scripted", "env.backend=pointmass", "model.width=16",
+                                   "model.depth=1", "model.head_depth=0", "data.n_demos=24")]
+    assert runner.invoke(app, ["train", "--task", "avoiding", *sets, "--epochs", "2", "--out", str(run),
+                               "--no-progress"]).exit_code == 0
+    args = ["control", "--checkpoint", str(run), "--search", "ppo", "--ppo-steps", "64", "--ppo-envs", "8",
+            "--targets", "000,012", "--fit-episodes", "0-1", "--test-episodes", "1000-1031", "--every", "3"]
+    tables = []
+    for out in ("a", "b"):
+        result = runner.invoke(app, [*args, "--out", str(tmp_path / out)])
+        assert result.exit_code == 0, result.output
+        table, meta = read_table(tmp_path / out / "avoiding_control-slfm-s0-ppo.parquet")
+        tables.append(table)
+        assert meta["ppo"]["timesteps"] == 64 and meta["timing"]["bc_accuracy"] >= 0
+    assert tables[0].equals(tables[1])
+    t = tables[0]
+    assert t.target.tolist() == ["000", "012"] and (t.schedule == "closed loop").all()
+    assert {"open_loop_schedule", "open_loop_test_success"} <= set(t.columns)
+    assert t.search.str.startswith("ppo").all() and t.test_success.between(0, 1).all()
+    bad = runner.invoke(app, [*args, "--warm-start", "random", "--out", str(tmp_path / "c")])
+    assert bad.exit_code == 1 and "--warm-start must be one of" in bad.output

@@ -1,0 +1,211 @@
+"""A closed-loop handle selector trained with PPO (stable-baselines3, optional extra `slfm[rl]`).
+
+1. Elites: the open-loop schedule `slfm control` chooses per target (exhaustive or CEM search on
+   the fit episodes' streams).
+2. Warm start: the PPO policy's actor is fitted by cross-entropy to the elites' handles at every
+   decision of every (target, fit episode) (behaviour cloning), as the paper initialises its PPO
+   selector from the CEM elites.
+3. PPO on `SelectorVecEnv`: N selector episodes advancing together on one batch environment; a
+   finished row restarts at once with the next stream episode id of the training range, its
+   target drawn from the named target stream.
+4. Evaluation: the deterministic selector (most probable handle) on the held-out test episodes,
+   every target on every test episode, beside the elites' open-loop schedules on the same streams.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import pandas as pd
+
+from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.config import ConfigError
+
+from .control import ControlConfig, control
+from .rollout import RolloutState
+from .selector import SelectorBatch
+
+
+def _sb3():
+    try:
+        import stable_baselines3
+        from stable_baselines3.common.vec_env import VecEnv
+    except ImportError:
+        raise ConfigError("--search ppo needs stable-baselines3: pip install 'slfm[rl]'") from None
+    return stable_baselines3, VecEnv
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    timesteps: int = 20_000  # selector decisions
+    n_envs: int = 32
+    n_steps: int = 16  # decisions per env per PPO rollout
+    batch_size: int = 128
+    n_epochs: int = 4
+    learning_rate: float = 3e-4
+    ent_coef: float = 0.01
+    bc_epochs: int = 200
+    train_episodes: tuple[int, int] = (100_000, 1_000_000)  # stream ids PPO trains on (apart from fit/test)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def make_vec_env(batch: SelectorBatch, n_envs: int, episodes: tuple[int, int]):
+    _, VecEnv = _sb3()
+    import gymnasium as gym
+
+    class SelectorVecEnv(VecEnv):
+        """n_envs selector episodes as one SB3 VecEnv; done rows restart with the next episode id."""
+
+        def __init__(self):
+            self.render_mode = None
+            space = gym.spaces.Box(-np.inf, np.inf, (batch.size,), np.float32)
+            super().__init__(n_envs, space, gym.spaces.Discrete(batch.n_handles))
+            self._next = episodes[0]
+            self._actions = None
+
+        def _ids(self, n: int) -> np.ndarray:
+            ids = (self._next + np.arange(n) - episodes[0]) % (episodes[1] - episodes[0]) + episodes[0]
+            self._next = int(ids[-1]) + 1 if n else self._next
+            return ids
+
+        def reset(self):
+            self.runner, self.state, self.target = batch.reset(self._ids(n_envs))
+            self.slot = np.zeros(n_envs, dtype=np.int64)
+            return batch.observe(self.state, self.target, self.slot)
+
+        def step_async(self, actions):
+            self._actions = np.asarray(actions, dtype=np.int64).reshape(n_envs)
+
+        def step_wait(self):
+            self.state = batch.advance(self.runner, self.state, self._actions, self.slot)
+            self.slot += 1
+            done = self.state.env.done.copy()
+            reward, routes = batch.outcome(self.state, self.target)
+            reward = np.where(done, reward, 0.0).astype(np.float32)
+            obs = batch.observe(self.state, self.target, self.slot)
+            infos = [{} for _ in range(n_envs)]
+            rows = np.flatnonzero(done)
+            if len(rows):
+                for i in rows:
+                    infos[i] = {"terminal_observation": obs[i], "route": routes[i],
+                                "TimeLimit.truncated": False}
+                _, fresh, fresh_target = batch.reset(self._ids(len(rows)))
+                keep = np.flatnonzero(~done)
+                merged = RolloutState.concatenate([self.state.take(keep), fresh])
+                order = np.argsort(np.concatenate([keep, rows]), kind="stable")
+                self.state = merged.take(order)
+                self.target = np.concatenate([self.target[keep], fresh_target])[order]
+                self.slot = np.concatenate([self.slot[keep], np.zeros(len(rows), dtype=np.int64)])[order]
+                obs = batch.observe(self.state, self.target, self.slot)
+            return obs, reward, done, infos
+
+        def close(self):
+            pass
+
+        def get_attr(self, attr_name, indices=None):
+            return [getattr(self, attr_name)] * len(self._indices(indices))
+
+        def set_attr(self, attr_name, value, indices=None):
+            setattr(self, attr_name, value)
+
+        def env_method(self, method_name, *args, indices=None, **kwargs):
+            raise NotImplementedError("SelectorVecEnv has no per-env methods")
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * len(self._indices(indices))
+
+        def _indices(self, indices):
+            return range(n_envs) if indices is None else ([indices] if isinstance(indices, int) else indices)
+
+    return SelectorVecEnv()
+
+
+def play(batch: SelectorBatch, choose, episodes: np.ndarray, targets: np.ndarray):
+    """Run `choose(obs, slot) -> handles` on every (episode, target) row; returns per-row reward,
+    route and the (obs, action) pairs of every decision."""
+    runner, state, target = batch.reset(episodes, targets)
+    slot = np.zeros(len(episodes), dtype=np.int64)
+    pairs_obs, pairs_act = [], []
+    while True:
+        live = ~state.env.done
+        if not live.any() or (slot >= batch.slots).all():
+            break
+        obs = batch.observe(state, target, slot)
+        handles = np.asarray(choose(obs, slot), dtype=np.int64)
+        pairs_obs.append(obs[live])
+        pairs_act.append(handles[live])
+        state = batch.advance(runner, state, handles, slot)
+        slot += 1
+    reward, routes = batch.outcome(state, target)
+    return reward, routes, np.concatenate(pairs_obs), np.concatenate(pairs_act)
+
+
+def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, seed: int) -> float:
+    """Fit the actor to the elites' handles (cross-entropy); returns the final training accuracy."""
+    import torch
+
+    policy = model.policy
+    optimiser = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    y = torch.as_tensor(actions, dtype=torch.long)
+    generator = torch.Generator().manual_seed(seed)
+    for _ in range(epochs):
+        for idx in torch.randperm(len(x), generator=generator).split(256):
+            loss = -policy.get_distribution(x[idx]).log_prob(y[idx]).mean()
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+    with torch.no_grad():
+        return float((policy.get_distribution(x).distribution.probs.argmax(-1) == y).float().mean())
+
+
+def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, warm_start: str = "exhaustive"):
+    """(per-target table, the trained SB3 model, timing); see the module docstring."""
+    import time
+
+    import torch
+
+    sb3, _ = _sb3()
+    t0 = time.perf_counter()
+    batch = SelectorBatch(ck, physics, cfg.seed, cfg.every, cfg.slots)
+    open_loop = control(ck, ControlConfig(**{**cfg.to_dict(), "search": warm_start}), physics)
+    t_search = time.perf_counter() - t0
+    elites = {row.target: np.array([int(c) for c in row.schedule]) for row in open_loop.itertuples()}
+    fit = np.arange(*cfg.fit_episodes)
+    target_ids = np.repeat(np.array([batch.targets.index(t) for t in cfg.targets]), len(fit))
+    episodes = np.tile(fit, len(cfg.targets))
+    schedule = np.stack([elites[batch.targets[t]] for t in target_ids])
+    elite_handles = lambda obs, slot: schedule[np.arange(len(slot)), np.minimum(slot, cfg.slots - 1)]  # noqa: E731
+    _, _, bc_obs, bc_act = play(batch, elite_handles, episodes, target_ids)
+    # SB3 seeds and draws from the global python/numpy/torch RNGs (its design): `slfm control`
+    # runs it in a process of its own, so nothing else shares them
+    env = make_vec_env(batch, ppo.n_envs, ppo.train_episodes)
+    model = sb3.PPO("MlpPolicy", env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
+                    learning_rate=ppo.learning_rate, ent_coef=ppo.ent_coef, gamma=1.0, gae_lambda=1.0,
+                    seed=cfg.seed, device="cpu", verbose=0)
+    bc_accuracy = _behaviour_clone(model, bc_obs, bc_act, ppo.bc_epochs, cfg.seed)
+    t_bc = time.perf_counter() - t0 - t_search
+    model.learn(total_timesteps=ppo.timesteps)
+    t_ppo = time.perf_counter() - t0 - t_search - t_bc
+
+    def greedy(obs, slot):
+        with torch.no_grad():
+            return model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs.argmax(-1).numpy()
+
+    test = np.arange(*cfg.test_episodes)
+    t_ids = np.repeat(np.array([batch.targets.index(t) for t in cfg.targets]), len(test))
+    reward, routes, _, _ = play(batch, greedy, np.tile(test, len(cfg.targets)), t_ids)
+    rows = []
+    for i, target in enumerate(cfg.targets):
+        mine = slice(i * len(test), (i + 1) * len(test))
+        base = open_loop[open_loop.target == target].iloc[0].to_dict()
+        rows.append({**base, "search": f"ppo (warm start: {warm_start})", "open_loop_schedule": base["schedule"],
+                     "open_loop_test_success": base["test_success"], "schedule": "closed loop",
+                     "test_success": float(reward[mine].mean()),
+                     "test_routes": pd.Series(routes[mine]).value_counts().to_json()})
+    timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy,
+              "total_s": time.perf_counter() - t0}
+    return pd.DataFrame(rows), model, timing
