@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from slfm_cli.checkpoint import Checkpoint
-from tasks.pusht import MAX_STEPS, TEST_SEED, PushTEnv, block_pose, side_name
+from tasks.pusht import MAX_STEPS, TEST_SEED, PushTEnv, block_pose, main_side, side_name
 
 from .rollout import CallLog, Rollouts, StepLog
 
@@ -35,7 +35,9 @@ def deploy_pusht(ck: Checkpoint, seed: int, n_episodes: int, first_seed: int = T
         "episode": np.arange(n_episodes), "reset_seed": final.reset_seed, "max_coverage": final.score,
         "final_coverage": final.coverage, "success": final.success, "steps": final.steps,
         "first_contact_side": [side_name(s) for s in final.first_contact_side],
-        "first_contact_step": final.first_contact_step, "n_calls": np.concatenate(n_calls),
+        "first_contact_step": final.first_contact_step,
+        "main_contact_side": [side_name(s) for s in main_side(final.contact_steps)],
+        "n_calls": np.concatenate(n_calls),
         "handles": [np.asarray(handles.get(e, []), dtype=np.int16) for e in range(n_episodes)],
     })
     steps_df = _steps_frame(steps, ck, seed) if steps is not None else None

@@ -11,7 +11,8 @@
    stream inside the window; methods without handles branch by noise.
 4. Label. The contact strategy of a branch is the side of the T it touches first (tasks/
    pusht.py: cap, left, right, foot; none if it never touches); `strategy_changed` compares the
-   two branches of a pair. Also each branch's max coverage and success, the mean distance
+   two branches of a pair; `main_side_changed` compares the sides they touched for the most env
+   steps (the pushing strategy rather than the approach). Also each branch's max coverage and success, the mean distance
    between the two agents (`future_sep_px`) and between the two blocks (`block_sep_px`) over the
    env steps after the decision, and `first_chunk_gap_px`, the distance between the two target
    chunks (flattened) the policy produced at the decision call. The exact-control rows (one per
@@ -35,6 +36,7 @@ from tasks.pusht import (
     TEST_SEED,
     PushTEnv,
     block_pose,
+    main_side,
     outline_distance,
     side_name,
     to_block_frame,
@@ -150,6 +152,7 @@ def run_chunk(ck: Checkpoint, cfg: PushTInterveneConfig, states: pd.DataFrame,
             env.replayed_steps - replayed_before)
     agent, block = _paths(log, len(take))
     fe = final.env
+    main = main_side(fe.contact_steps)
     out = []
     for s_idx, st in enumerate(states.itertuples()):
         base = s_idx * n_arms
@@ -165,6 +168,8 @@ def run_chunk(ck: Checkpoint, cfg: PushTInterveneConfig, states: pd.DataFrame,
                    "decision_call": st.decision_call, "decision_step": st.decision_step, "decision_state": key,
                    "intervention": kind, "handle_a": ha, "handle_b": hb, "side_a": side_a, "side_b": side_b,
                    "strategy_changed": side_a != side_b,
+                   "main_side_a": side_name(main[ra]), "main_side_b": side_name(main[rb]),
+                   "main_side_changed": bool(main[ra] != main[rb]),
                    "contact_step_a": int(fe.first_contact_step[ra]), "contact_step_b": int(fe.first_contact_step[rb]),
                    "coverage_a": float(fe.score[ra]), "coverage_b": float(fe.score[rb]),
                    "success_a": bool(fe.success[ra]), "success_b": bool(fe.success[rb]),

@@ -100,14 +100,15 @@ def pusht_intervention_section(pairs: pd.DataFrame, out: Path) -> str:
              "Decision call: the first policy call with the agent within the rule's distance of the T's outline "
              "and no contact yet. Strategy: the side of the T a branch touches first (cap, left, right, foot; none "
              "= never). Strategy changed: the two branches of a pair first touch different sides (one touching and "
-             "one not counts); Both touch: the same among the pairs whose branches both touch. Mean [95% two-level "
+             "one not counts); Both touch: the same among the pairs whose branches both touch; Main side changed: the "
+             "sides the two branches touched for the most env steps differ (the pushing strategy). Mean [95% two-level "
              "bootstrap: seeds, then states]; per-seed means beside. "
              "States: distinct decision states. Chunk gap: distance between the two target chunks (flattened, px) "
              "the policy produced at the decision call. The paper shows PushT branches as figures only "
              "(no numbers).", "",
              "| Method | Rule | Intervention | Seeds | Pairs | States | Median decision step | Strategy changed | "
-             "Per seed | Both touch: changed | Agent sep. (px) | Block sep. (px) | Chunk gap (px) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "Per seed | Both touch: changed | Main side changed | Agent sep. (px) | Block sep. (px) | "
+             "Chunk gap (px) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for (method, rule, kind), g in sorted(df.groupby(["method", "decision_rule", "intervention"]),
                                           key=lambda it: (_ordered(df.method).index(it[0][0]), it[0][1],
                                                           KIND_ORDER.index(it[0][2]) if it[0][2] in KIND_ORDER
@@ -119,10 +120,16 @@ def pusht_intervention_section(pairs: pd.DataFrame, out: Path) -> str:
         both = g[g.both_contact > 0]
         both_text = (f"{both.strategy_changed.mean():.3f} (n={len(both)})" if len(both) else "n/a")
         gap = f"{g.first_chunk_gap_px.mean():.1f}" if "first_chunk_gap_px" in g.columns else "—"
+        if "main_side_changed" in g.columns and g.main_side_changed.notna().all():
+            v = g.main_side_changed.astype(float).to_numpy()
+            m_lo, m_hi = interval(v, seeds, clusters, purpose + "/main")
+            main_text = f"{v.mean():.3f} [{m_lo:.3f}, {m_hi:.3f}]"
+        else:
+            main_text = "—"
         lines.append(f"| {method} | {rule} | {kind} | {g.seed.nunique()} | {len(g)} | "
                      f"{g.decision_state.nunique()} | {g.decision_step.median():.0f} | "
                      f"{g.strategy_changed.mean():.3f} [{lo:.3f}, {hi:.3f}] | {per} | {both_text} | "
-                     f"{g.future_sep_px.mean():.1f} | {g.block_sep_px.mean():.1f} | {gap} |")
+                     f"{main_text} | {g.future_sep_px.mean():.1f} | {g.block_sep_px.mean():.1f} | {gap} |")
     figure = out / "pusht_branches.png"
     if branch_figure(pairs, figure):
         lines += ["", "Branches from matched states (first seed of each method; colour = forced handle or noise "

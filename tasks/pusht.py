@@ -20,11 +20,12 @@ at most 300 env steps; success = coverage > 0.95, which ends the episode (its sc
 The coverage is gym-pusht's quantity computed reproducibly here (`coverage`, see there).
 Test episodes e = 0, 1, ... reset with seed TEST_SEED + e (DP's test seeds 100000-100049).
 
-Contact strategy (the intervention label): the side of the T the agent first touches, judged
+Contact strategy (the intervention labels): the side of the T the agent first touches, judged
 after every env step in the block frame: the agent's centre is within AGENT_RADIUS +
 CONTACT_MARGIN of the T outline, and the nearest outline edge names the side: `cap` (the bar's
 straight face, local y = 0), `foot` (the stem's end, y = 120), `left` (the faces with local
-x < 0: the bar's left end and underside, the stem's left face) or `right` (their mirror).
+x < 0: the bar's left end and underside, the stem's left face) or `right` (their mirror); and
+the side it touched for the most env steps (`main_side`).
 
 Snapshot/restore: pymunk keeps contact impulses between steps (warm starting) that its API
 neither reads nor writes, so bodies' positions and velocities alone do not continue a run bit
@@ -173,6 +174,12 @@ def side_name(index: int) -> str:
     return "none" if index < 0 else SIDES[int(index)]
 
 
+def main_side(contact_steps: np.ndarray) -> np.ndarray:
+    """(n,) the side each agent touched for the most env steps (ties: the first in SIDES),
+    NO_CONTACT where it never touched: the pushing strategy, beside the first side touched."""
+    return np.where(contact_steps.sum(1) > 0, contact_steps.argmax(1), NO_CONTACT)
+
+
 def make_simulator():
     """One gym-pusht PushTEnv (state observations, nothing rendered)."""
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame prints a banner on import
@@ -202,6 +209,7 @@ class PushTState:
     success: np.ndarray  # (n,) bool
     first_contact_step: np.ndarray  # (n,) int64, env step of the first contact, -1 = none yet
     first_contact_side: np.ndarray  # (n,) int64, index into SIDES, NO_CONTACT = none yet
+    contact_steps: np.ndarray  # (n, 4) int64, env steps ending in contact with each side
     sim_id: np.ndarray  # (n,) int64, the simulator that held this row when it was taken
 
     def __len__(self) -> int:
@@ -261,6 +269,7 @@ class PushTEnv:
                            coverage=np.zeros(n), score=np.zeros(n), done=np.zeros(n, dtype=bool),
                            success=np.zeros(n, dtype=bool), first_contact_step=np.full(n, -1, dtype=np.int64),
                            first_contact_side=np.full(n, NO_CONTACT, dtype=np.int64),
+                           contact_steps=np.zeros((n, len(SIDES)), dtype=np.int64),
                            sim_id=np.full(n, -1, dtype=np.int64))
         for r in range(n):
             sim = make_simulator()
@@ -349,6 +358,8 @@ class PushTEnv:
             first = (s.first_contact_side[rows] == NO_CONTACT) & (side >= 0)
             s.first_contact_side[rows[first]] = side[first]
             s.first_contact_step[rows[first]] = s.steps[rows[first]]
+            touching = side >= 0
+            s.contact_steps[rows[touching], side[touching]] += 1
             s.done[rows] = s.success[rows] | (s.steps[rows] >= self.max_steps)
         return StepResult(obs=self.observation(), done=s.done.copy(), success=s.success.copy(),
                           steps=s.steps.copy())

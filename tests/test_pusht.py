@@ -85,7 +85,8 @@ def test_restored_snapshot_continues_bit_for_bit():
         fresh.restore(snap)
         again = _drive(fresh, 40)
         assert all(np.array_equal(a, b) for a, b in zip(reference, again, strict=True))
-        for name in ("score", "coverage", "first_contact_side", "first_contact_step", "agent", "block"):
+        for name in ("score", "coverage", "first_contact_side", "first_contact_step", "contact_steps", "agent",
+                     "block"):
             assert np.array_equal(getattr(fresh.snapshot(), name), getattr(ref_state, name))
 
 
@@ -131,6 +132,13 @@ def test_coverage_is_gym_pushts_and_reproducible():
     assert max(seen) > 0.3 and min(seen) < max(seen)
     assert coverage(np.array(GOAL_POSE)) == pytest.approx(1.0, abs=1e-12)
     assert coverage(np.array([60.0, 60.0, 0.0])) == 0.0
+
+
+def test_main_side_is_the_side_touched_longest():
+    from tasks.pusht import main_side
+
+    counts = np.array([[0, 0, 0, 0], [3, 5, 0, 1], [2, 0, 0, 2]])
+    assert main_side(counts).tolist() == [NO_CONTACT, 1, 0]
 
 
 def test_scripted_demos_are_deterministic_and_touch_the_block():
@@ -229,6 +237,8 @@ def test_deploy_intervene_report_commands(tiny_runs, tmp_path):
     assert episodes.reset_seed.tolist() == [100000, 100001, 100002]
     assert meta["backend"] == "gym-pusht" and "pymunk" in meta["simulator"]
     assert ((episodes.max_coverage >= 0) & (episodes.max_coverage <= 1)).all()
+    touched = episodes.first_contact_side != "none"
+    assert ((episodes.main_contact_side != "none") == touched).all()
     again = runner.invoke(app, ["deploy", "--checkpoint", str(tiny_runs / "slfm"), "--out", str(tmp_path / "again"),
                                 "--episodes", "3", "--no-progress"])
     assert again.exit_code == 0
@@ -243,6 +253,7 @@ def test_deploy_intervene_report_commands(tiny_runs, tmp_path):
     exact = pairs[pairs.intervention == "same_handle"]
     assert len(exact) == 3 * 4 and (exact.future_sep_px == 0).all() and (exact.block_sep_px == 0).all()
     assert (exact.side_a == exact.side_b).all() and not exact.strategy_changed.any()
+    assert not exact.main_side_changed.any() and set(pairs.main_side_a) <= {"cap", "left", "right", "foot", "none"}
     assert set(pairs.intervention) == {"change_handle", "same_handle", "same_handle_new_noise"}
     assert exact.agent_path.map(len).gt(0).all()
     fm_pairs, _ = read_table(out / "pusht_interventions-fm-s0.parquet")
