@@ -16,8 +16,9 @@
    between the two agents (`future_sep_px`) and between the two blocks (`block_sep_px`) over the
    env steps after the decision, and `first_chunk_gap_px`, the distance between the two target
    chunks (flattened) the policy produced at the decision call. The exact-control rows (one per
-   state and k) carry the branch's agent path (x, y per step) and block poses (x, y, angle per
-   step) from the decision on, as flat float32 lists, for the branch figure.
+   handle or noise branch) of the first PATH_STATES states carry the branch's agent path (x, y
+   per step) and block poses (x, y, angle per step) from the decision on, as flat float32 lists,
+   for the branch figure.
 """
 
 from __future__ import annotations
@@ -42,7 +43,15 @@ from tasks.pusht import (
     to_block_frame,
 )
 
-from .intervene import NOISE_CONTROL, _separation, _state_key, first_chunks, intervention_kind, run_protocol
+from .intervene import (
+    NOISE_CONTROL,
+    PATH_STATES,
+    _separation,
+    _state_key,
+    first_chunks,
+    intervention_kind,
+    run_protocol,
+)
 from .rollout import CallLog, Intervention, Rollouts, StepLog
 
 
@@ -178,7 +187,7 @@ def run_chunk(ck: Checkpoint, cfg: PushTInterveneConfig, states: pd.DataFrame,
                    "block_sep_px": _separation(block[ra][:, :2], block[rb][:, :2]),
                    "first_chunk_gap_px": float(np.linalg.norm(chunks[ra] - chunks[rb])),
                    "agent_path": None, "block_path": None}
-            if kind == control:
+            if kind == control and st.state_id < PATH_STATES:
                 row["agent_path"] = agent[ra].astype(np.float32).reshape(-1).tolist()
                 row["block_path"] = block[ra].astype(np.float32).reshape(-1).tolist()
             out.append(row)

@@ -76,9 +76,12 @@ def pusht_section(episodes: pd.DataFrame) -> str:
     lines = ["## PushT (gym-pusht, Diffusion Policy's human demonstrations)", "",
              "Mean max coverage: per test episode the maximum over its 300 steps of min(coverage / 0.95, 1), "
              "averaged over the episodes of a seed (test reset seeds from 100000), then mean ± s.d. over training "
-             "seeds (per-seed values beside). Success: coverage > 0.95. Recipe: the training preset and epochs "
-             "(the paper's own PushT recipe is not given; its appendix lists the Avoiding one). Paper: its PushT "
-             "column.", "",
+             "seeds (per-seed values beside). Success: coverage > 0.95. Recipe: the training preset and epochs; "
+             "`cpu` has 3 residual layers in encoder and field and 1 in the source head, learned source scales "
+             "(floor sigma_min = 0.5), the one-handle loss estimator and batch 512, where the paper's appendix "
+             "(its Avoiding recipe; the PushT one is not given) has six layers everywhere, sigma_iso = 1.0, the "
+             "full sum over handles and 2000 epochs. Observation 2 frames, 16-step chunks, 8 executed. Paper: its "
+             "PushT column.", "",
              "| Method | Recipe | Seeds | Episodes / seed | Mean max coverage | Per seed | Success | Paper |",
              "|---|---|---|---|---|---|---|---|"]
     for (method, recipe), g in sorted(per_seed.groupby(["method", "recipe"]),

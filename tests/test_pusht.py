@@ -255,7 +255,7 @@ def test_deploy_intervene_report_commands(tiny_runs, tmp_path):
     assert (exact.side_a == exact.side_b).all() and not exact.strategy_changed.any()
     assert not exact.main_side_changed.any() and set(pairs.main_side_a) <= {"cap", "left", "right", "foot", "none"}
     assert set(pairs.intervention) == {"change_handle", "same_handle", "same_handle_new_noise"}
-    assert exact.agent_path.map(len).gt(0).all()
+    assert exact.agent_path.map(len).gt(0).all()  # 3 states: all within the first PATH_STATES
     fm_pairs, _ = read_table(out / "pusht_interventions-fm-s0.parquet")
     assert set(fm_pairs.intervention) == {"noise_resample", "same_noise"}
 
