@@ -100,8 +100,8 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
              "route digit was still open at the decision. *Route-change split*: share of pairs whose routes "
              "differ with both succeeding / exactly one failing / both failing. `same_handle_new_noise` holds "
              "the handle and redraws only the source noise inside the window. *Chunk gap*: distance between the two "
-             "action chunks the policy produced at the decision call (commanded displacements, flattened; — for "
-             "tables made before it was recorded).", ""]
+             "action chunks the policy produced at the decision call (commanded displacements, flattened), over the "
+             "seeds whose tables record it (named when not all do).", ""]
     header = ["| Method | Intervention | Seeds | Episodes | States | Decision step (median) | Open L1/L2/L3 | Pairs "
               "| Future sep. (m) | Route changed | Both success | Both-succ. route chg. | Route-change split "
               "| Route changed per seed | Chunk gap (mm) |", "|" + "---|" * 15]
@@ -185,8 +185,11 @@ def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:
     n_states = g.decision_state.nunique() if "decision_state" in g.columns and g.decision_state.notna().all() \
         else g.cluster.nunique()
     decision = g.drop_duplicates("cluster").decision_step.median()
-    gap = (f"{1e3 * g.first_chunk_gap.mean():.2f}" if "first_chunk_gap" in g.columns and g.first_chunk_gap.notna().all()
-           else "—")
+    gap = "—"
+    if "first_chunk_gap" in g.columns and g.first_chunk_gap.notna().any():
+        have = g[g.first_chunk_gap.notna()]
+        gap = f"{1e3 * have.first_chunk_gap.mean():.2f}" + (
+            "" if len(have) == len(g) else f" (seed {', '.join(map(str, sorted(have.seed.unique())))})")
     return (f"| {LABELS.get(method, method)} | {kind} | {g.seed.nunique()} | {g.cluster.nunique()} | {n_states} | "
             f"{decision:g} | {_open_digits(g)} | {len(g)} | " + " | ".join(cells) + f" | {split} | {per_seed} | "
             f"{gap} |")
