@@ -206,54 +206,80 @@ def _state_key(history: np.ndarray, commanded: np.ndarray) -> str:
                            digest_size=8).hexdigest()
 
 
+@dataclass(frozen=True)
+class BranchPlan:
+    """The branch rows of a chunk of matched states, arms per state: K primary branches (one per
+    handle / noise branch), K exact controls and, with handles, K same-handle branches whose noise
+    inside the window is their own."""
+
+    n_handles: int
+    n_arms: int
+    take: np.ndarray  # (rows,) the matched state each branch row continues
+    first_call: np.ndarray  # (rows,) its decision call
+    intervention: Intervention
+
+    def jobs(self, s_idx: int, pairs, changed: str, control: str) -> list[tuple[str, int, int, int, int]]:
+        """(kind, handle a, handle b, row a, row b) of every pair the state's rows are compared in."""
+        K, base = self.n_handles, s_idx * self.n_arms
+        out = [(changed, a, b, base + a, base + b) for a, b in pairs]
+        out += [(control, k, k, base + k, base + K + k) for k in range(K)]
+        if self.n_arms == 3 * K:
+            out += [(NOISE_CONTROL, k, k, base + k, base + 2 * K + k) for k in range(K)]
+        return out
+
+
+def plan_branches(ck: Checkpoint, decision_calls: np.ndarray, window: int) -> BranchPlan:
+    K = ck.cfg.model.n_handles
+    handles = ck.policy.has_handles
+    arms = np.concatenate([np.arange(K)] * (3 if handles else 2))
+    n_states, n_arms = len(decision_calls), len(arms)
+    arm = np.tile(arms, n_states)
+    first_call = np.repeat(np.asarray(decision_calls), n_arms)
+    if handles:
+        noise = np.tile(np.r_[np.zeros(2 * K, dtype=np.int64), np.ones(K, dtype=np.int64)], n_states)
+        iv = Intervention(first_call=first_call, window=window, handle=arm, noise_branch=noise)
+    else:
+        iv = Intervention(first_call=first_call, window=window, handle=np.full_like(arm, -1),
+                          noise_branch=arm + 1)
+    return BranchPlan(K, n_arms, np.repeat(np.arange(n_states), n_arms), first_call, iv)
+
+
+def per_row(log: StepLog, n_rows: int) -> list[np.ndarray]:
+    """Per batch row, its observation after every logged step, in order."""
+    if not log.rows:
+        return [np.zeros((0, 0))] * n_rows
+    row_ids = np.concatenate([r[0] for r in log.rows])
+    obs = np.concatenate([r[3] for r in log.rows])
+    order = np.argsort(row_ids, kind="stable")
+    bounds = np.searchsorted(row_ids[order], np.arange(n_rows + 1))
+    return [obs[order[bounds[i]:bounds[i + 1]]] for i in range(n_rows)]
+
+
 def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physics,
               runner_timing: dict | None = None) -> pd.DataFrame:
-    K = ck.cfg.model.n_handles
     changed, control = intervention_kind(ck)
     runner = Rollouts(ck, cfg.seed, AvoidingEnv(len(states), physics))
     prefix = replay_prefix(runner, states.episode.to_numpy(), states.decision_call.to_numpy())
-    # arms per state: K primary branches (one per handle / noise branch), K exact controls and,
-    # with handles, K same-handle branches whose noise inside the window is their own
-    handles = ck.policy.has_handles
-    arms = np.concatenate([np.arange(K)] * (3 if handles else 2))
-    n_arms = len(arms)
-    take = np.repeat(np.arange(len(states)), n_arms)
-    branches = prefix.take(take)
-    arm = np.tile(arms, len(states))
-    first_call = np.repeat(states.decision_call.to_numpy(), n_arms)
-    if handles:
-        noise = np.tile(np.r_[np.zeros(2 * K, dtype=np.int64), np.ones(K, dtype=np.int64)], len(states))
-        iv = Intervention(first_call=first_call, window=cfg.window, handle=arm, noise_branch=noise)
-    else:
-        iv = Intervention(first_call=first_call, window=cfg.window, handle=np.full_like(arm, -1),
-                          noise_branch=arm + 1)
+    plan = plan_branches(ck, states.decision_call.to_numpy(), cfg.window)
+    branches = prefix.take(plan.take)
     steps, calls = StepLog(), CallLog()
     start_steps = branches.env.steps.copy()
-    final = runner.run(branches, intervention=iv, steps_log=steps, calls_log=calls)
-    chunks = first_chunks(calls, first_call)
+    final = runner.run(branches, intervention=plan.intervention, steps_log=steps, calls_log=calls)
+    chunks = first_chunks(calls, plan.first_call)
     if runner_timing is not None:
         runner_timing["policy_s"] = runner_timing.get("policy_s", 0.0) + runner.policy_s
         runner_timing["env_s"] = runner_timing.get("env_s", 0.0) + runner.env_s
         runner_timing["branch_steps"] = runner_timing.get("branch_steps", 0) + int(
             (final.env.steps - start_steps).sum())
         runner_timing["replay_steps"] = runner_timing.get("replay_steps", 0) + int(prefix.env.steps.sum())
-    row_ids = np.concatenate([r[0] for r in steps.rows])
-    positions = np.concatenate([r[3] for r in steps.rows])[:, 2:4]
-    order = np.argsort(row_ids, kind="stable")
-    bounds = np.searchsorted(row_ids[order], np.arange(len(take) + 1))
-    traj = [positions[order[bounds[i]:bounds[i + 1]]] for i in range(len(take))]
+    traj = [obs[:, AvoidingEnv.POSITION] for obs in per_row(steps, len(plan.take))]
     routes = [route_string(row) for row in final.env.route_digits]
     at_decision = [route_string(row) for row in prefix.env.route_digits]
     out = []
     for s_idx, st in enumerate(states.itertuples()):
-        base = s_idx * n_arms
-        jobs = [(changed, a, b, base + a, base + b) for a, b in cfg.pairs]
-        jobs += [(control, k, k, base + k, base + K + k) for k in range(K)]
-        if handles:
-            jobs += [(NOISE_CONTROL, k, k, base + k, base + 2 * K + k) for k in range(K)]
         key = _state_key(prefix.history[s_idx], prefix.env.commanded[s_idx])
         keep_path = getattr(st, "rule_rank", PATH_STATES) < PATH_STATES
-        for kind, ha, hb, ra, rb in jobs:
+        for kind, ha, hb, ra, rb in plan.jobs(s_idx, cfg.pairs, changed, control):
             out.append({"state_id": st.state_id, "decision_rule": st.decision_rule,
                         "decision_depth": st.decision_depth, "episode": st.episode,
                         "decision_call": st.decision_call, "decision_step": st.decision_step,

@@ -34,6 +34,7 @@ from slfm_cli.config import ConfigError
 from tasks.pusht import (
     MAX_STEPS,
     NO_CONTACT,
+    POSITION,
     TEST_SEED,
     PushTEnv,
     block_pose,
@@ -44,15 +45,17 @@ from tasks.pusht import (
 )
 
 from .intervene import (
-    NOISE_CONTROL,
     PATH_STATES,
     _separation,
     _state_key,
     first_chunks,
     intervention_kind,
+    per_row,
+    plan_branches,
+    replay_prefix,
     run_protocol,
 )
-from .rollout import CallLog, Intervention, Rollouts, StepLog
+from .rollout import CallLog, Rollouts, StepLog
 
 
 @dataclass(frozen=True)
@@ -114,63 +117,34 @@ def find_matched_states(ck: Checkpoint, cfg: PushTInterveneConfig, timing: dict 
     return table
 
 
-def _paths(log: StepLog, n_rows: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Per branch row: agent positions (T, 2) and block poses (T, 3: x, y, angle) after each step."""
-    if not log.rows:
-        return [np.zeros((0, 2))] * n_rows, [np.zeros((0, 3))] * n_rows
-    row_ids = np.concatenate([r[0] for r in log.rows])
-    obs = np.concatenate([r[3] for r in log.rows])
-    order = np.argsort(row_ids, kind="stable")
-    bounds = np.searchsorted(row_ids[order], np.arange(n_rows + 1))
-    poses = block_pose(obs)
-    agent = [obs[order[bounds[i]:bounds[i + 1]], 18:20] for i in range(n_rows)]
-    block = [poses[order[bounds[i]:bounds[i + 1]]] for i in range(n_rows)]
-    return agent, block
-
-
 def run_chunk(ck: Checkpoint, cfg: PushTInterveneConfig, states: pd.DataFrame,
               timing: dict | None = None) -> pd.DataFrame:
-    K = ck.cfg.model.n_handles
     changed, control = intervention_kind(ck)
     env = PushTEnv(first_seed=cfg.first_seed)
     runner = Rollouts(ck, cfg.seed, env)
-    prefix = runner.run(runner.initial(states.episode.to_numpy()), stop_at_call=states.decision_call.to_numpy())
-    handles = ck.policy.has_handles
-    arms = np.concatenate([np.arange(K)] * (3 if handles else 2))
-    n_arms = len(arms)
-    take = np.repeat(np.arange(len(states)), n_arms)
-    branches = prefix.take(take)
-    arm = np.tile(arms, len(states))
-    first_call = np.repeat(states.decision_call.to_numpy(), n_arms)
-    if handles:
-        noise = np.tile(np.r_[np.zeros(2 * K, dtype=np.int64), np.ones(K, dtype=np.int64)], len(states))
-        iv = Intervention(first_call=first_call, window=cfg.window, handle=arm, noise_branch=noise)
-    else:
-        iv = Intervention(first_call=first_call, window=cfg.window, handle=np.full_like(arm, -1),
-                          noise_branch=arm + 1)
+    prefix = replay_prefix(runner, states.episode.to_numpy(), states.decision_call.to_numpy())
+    plan = plan_branches(ck, states.decision_call.to_numpy(), cfg.window)
+    branches = prefix.take(plan.take)
     log, calls = StepLog(), CallLog()
     start_steps = branches.env.steps.copy()
     replayed_before = env.replayed_steps
-    final = runner.run(branches, intervention=iv, steps_log=log, calls_log=calls)
-    chunks = first_chunks(calls, first_call)
+    final = runner.run(branches, intervention=plan.intervention, steps_log=log, calls_log=calls)
+    chunks = first_chunks(calls, plan.first_call)
     if timing is not None:
         timing["policy_s"] = timing.get("policy_s", 0.0) + runner.policy_s
         timing["env_s"] = timing.get("env_s", 0.0) + runner.env_s
         timing["branch_steps"] = timing.get("branch_steps", 0) + int((final.env.steps - start_steps).sum())
         timing["replay_steps"] = timing.get("replay_steps", 0) + int(prefix.env.steps.sum()) + (
             env.replayed_steps - replayed_before)
-    agent, block = _paths(log, len(take))
+    frames = per_row(log, len(plan.take))  # agent position and block pose after each step
+    agent = [f[:, POSITION] if len(f) else np.zeros((0, 2)) for f in frames]
+    block = [block_pose(f) if len(f) else np.zeros((0, 3)) for f in frames]
     fe = final.env
     main = main_side(fe.contact_steps)
     out = []
     for s_idx, st in enumerate(states.itertuples()):
-        base = s_idx * n_arms
-        jobs = [(changed, a, b, base + a, base + b) for a, b in cfg.pairs]
-        jobs += [(control, k, k, base + k, base + K + k) for k in range(K)]
-        if handles:
-            jobs += [(NOISE_CONTROL, k, k, base + k, base + 2 * K + k) for k in range(K)]
         key = _state_key(prefix.history[s_idx], prefix.env.block[s_idx])
-        for kind, ha, hb, ra, rb in jobs:
+        for kind, ha, hb, ra, rb in plan.jobs(s_idx, cfg.pairs, changed, control):
             side_a, side_b = side_name(fe.first_contact_side[ra]), side_name(fe.first_contact_side[rb])
             row = {"state_id": st.state_id, "decision_rule": st.decision_rule, "decision_depth": st.decision_depth,
                    "episode": st.episode, "reset_seed": cfg.first_seed + int(st.episode),
