@@ -303,20 +303,28 @@ def intervene(
     """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
     if task is not None and task not in ("avoiding", "pusht"):
         _fail(f"--task must be avoiding or pusht for intervene, got '{task}'")
-    if (task or _checkpoint_task(checkpoint)) == "pusht":
+    try:
+        from slfm_cli import checkpoint as ck_mod
+
+        ck = ck_mod.load(checkpoint, expect_task=task)
+        if ck.cfg.task not in ("avoiding", "pusht"):
+            raise ck_mod.CheckpointError(f"checkpoint {ck_mod.model_path(checkpoint)} was trained on task "
+                                         f"'{ck.cfg.task}', not 'avoiding'")
+    except _known_errors() as exc:
+        _fail(str(exc))
+    if ck.cfg.task == "pusht":
         avoiding_only = {"--entropy-threshold": entropy_threshold != 0.5, "--decision": decision != "band",
                          "--depths": depths != "", "--backend": backend is not None,
                          "--l3-radius": l3_radius is not None, "--allow-backend-change": allow_backend_change}
         given = [name for name, changed in avoiding_only.items() if changed]
         if given:
             _fail(f"{', '.join(given)}: Avoiding options; a PushT checkpoint takes --near and --first-seed")
-        _intervene_pusht(checkpoint, out, pairs, window, 50 if states is None else states, near, candidates,
+        _intervene_pusht(ck, out, pairs, window, 50 if states is None else states, near, candidates,
                          10 if chunk is None else chunk, seed, first_seed, min_prefix_calls, progress)
         return
     states = 64 if states is None else states
     chunk = 40 if chunk is None else chunk
     try:
-        from slfm_cli import checkpoint as ck_mod
         from slfm_cli.config import ConfigError, check_seed
         from tasks.avoiding import MAX_STEPS
 
@@ -333,7 +341,6 @@ def intervene(
         from protocols.intervene import parse_depths
 
         depth_list = parse_depths(depths, decision)
-        ck = ck_mod.load(checkpoint, expect_task=task or "avoiding")
         from protocols.intervene import InterveneConfig, parse_pairs
         from protocols.intervene import intervene as run_intervene
 
@@ -357,22 +364,11 @@ def intervene(
     typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
 
 
-def _checkpoint_task(checkpoint: Path) -> str | None:
-    """The task a checkpoint names (None when it cannot be read: the loader then says why)."""
-    try:
-        from slfm_cli import checkpoint as ck_mod
-
-        return ck_mod.load(checkpoint).cfg.task
-    except Exception:  # noqa: BLE001 - the command's own load reports the error
-        return None
-
-
-def _intervene_pusht(checkpoint, out, pairs, window, states, near, candidates, chunk, seed, first_seed,
+def _intervene_pusht(ck, out, pairs, window, states, near, candidates, chunk, seed, first_seed,
                      min_prefix_calls, progress) -> None:
     try:
         from protocols.intervene import parse_pairs
         from protocols.intervene_pusht import PushTInterveneConfig, check_config, intervene_pusht
-        from slfm_cli import checkpoint as ck_mod
         from slfm_cli.config import ConfigError, check_seed
 
         if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
@@ -382,7 +378,6 @@ def _intervene_pusht(checkpoint, out, pairs, window, states, near, candidates, c
         if seed is not None:
             check_seed(seed, "--seed")
         check_seed(first_seed, "--first-seed")
-        ck = ck_mod.load(checkpoint, expect_task="pusht")
         eval_seed = ck.cfg.seed if seed is None else seed
         cfg = PushTInterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window,
                                    n_states=states, near=near, candidates=candidates, chunk=chunk, seed=eval_seed,
