@@ -225,15 +225,17 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     return cfg
 
 
-def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any]) -> str:
+def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
     """The preset whose model/loss/train values a stored config carries ("default", a preset name,
-    or "custom"), so tables made before configs named their preset are labelled too."""
+    or "custom"), so tables made before configs named their preset are labelled too; keys named
+    in `ignore` (besides device and threads) may differ."""
     if not config:
         return "custom"
     sections = ("model", "loss", "train")
+    skipped = ("device", "threads", *ignore)
 
     def values(d):
-        return {s: {k: v for k, v in d.get(s, {}).items() if k not in ("device", "threads")} for s in sections}
+        return {s: {k: v for k, v in d.get(s, {}).items() if k not in skipped} for s in sections}
 
     stored = values(config)
     for name in (None, *PRESETS):

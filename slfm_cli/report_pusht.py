@@ -20,28 +20,12 @@ KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_no
 def recipe_of(config: dict) -> str:
     """'PRESET, N epochs': the preset whose values the stored config carries apart from the epoch
     count ('custom' for none), and the epochs it trained for."""
-    import dataclasses
-    import json
-
     from tasks.pusht_task import PushTTask
 
-    from .config import PRESETS, ConfigError, build
+    from .config import preset_of
 
-    def values(d):
-        return {s: {k: v for k, v in d.get(s, {}).items() if k not in ("device", "threads", "epochs")}
-                for s in ("model", "loss", "train")}
-
-    stored = json.loads(json.dumps(values(config)))
-    name = "custom"
-    for candidate in (None, *PRESETS):
-        try:
-            cfg = build("pusht", config.get("method", "slfm"), 0, PushTTask().defaults(), candidate)
-        except ConfigError:
-            continue
-        if values(json.loads(json.dumps(dataclasses.asdict(cfg)))) == stored:
-            name = candidate or "default"
-            break
-    return f"{name}, {int(config.get('train', {}).get('epochs', 0))} epochs"
+    preset = preset_of(config, PushTTask().defaults(), ignore=("epochs",))
+    return f"{preset}, {int(config.get('train', {}).get('epochs', 0))} epochs"
 
 
 def label_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
