@@ -12,7 +12,9 @@ number is not a property of the noise it was chosen on. Search:
   success, ties by draw order) refit the distribution (smoothed), for `iterations` rounds.
 
 A rollout succeeds for a target when it ends successfully on exactly that route. The free
-baseline is the same rate for free sampling on the test episodes.
+baseline is the same rate for free sampling on the test episodes. For every target reached on a
+test stream, the row keeps that rollout's TCP path (the first such test episode), the handle
+active on each of its steps and the points where the selector decided, for the report's figure.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from slfm_cli.checkpoint import Checkpoint
 from slfm_cli.config import ConfigError
 from tasks.avoiding import AvoidingEnv, route_string
 
-from .rollout import OpenLoopSchedule, Rollouts
+from .rollout import CallLog, OpenLoopSchedule, Rollouts, StepLog, per_row
 
 ALL_ROUTES = tuple(f"{a}{b}{c}" for a in range(2) for b in range(3) for c in range(4))
 SEARCHES = ("exhaustive", "cem")
@@ -90,6 +92,34 @@ def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray,
                          "success": state.env.success.copy()})
 
 
+def schedule_paths(ck: Checkpoint, physics, seed: int, schedules: np.ndarray, episodes: np.ndarray,
+                   every: int) -> list[dict]:
+    """Rollout i of schedule i on stream episode i, logged: its TCP path (start, then after each
+    step), the handle that produced each step's action and the path indices of the slot decisions.
+
+    Rollouts are batch-invariant, so these rows equal the same rows inside `rollout_schedules`."""
+    runner = Rollouts(ck, seed, AvoidingEnv(len(episodes), physics))
+    per_call = np.repeat(schedules, every, axis=1).T  # (calls, rows)
+    state = runner.initial(np.asarray(episodes))
+    start = state.history[:, -1, AvoidingEnv.POSITION].copy()
+    steps, calls = StepLog(), CallLog()
+    runner.run(state, schedule=OpenLoopSchedule(per_call), steps_log=steps, calls_log=calls)
+    traj = per_row(steps, len(episodes))
+    row, step, call = (np.concatenate(x) for x in (calls.row, calls.step, calls.call))
+    handle = np.concatenate(calls.handle)
+    out = []
+    for i in range(len(episodes)):
+        mine = row == i
+        path = np.vstack([start[i], traj[i][:, AvoidingEnv.POSITION]])
+        # step j (path segment j -> j + 1) executes the chunk of the last call made at or before it
+        made = np.searchsorted(step[mine], np.arange(len(path) - 1), side="right") - 1
+        decided = (call[mine] % every == 0) & (call[mine] < schedules.shape[1] * every)
+        out.append({"path": path.astype(np.float32).reshape(-1).tolist(),
+                    "path_handle": handle[mine][made].tolist(),
+                    "path_decisions": step[mine][decided].tolist()})
+    return out
+
+
 def _reached(outcomes: pd.DataFrame, target: str) -> pd.Series:
     return (outcomes.route == target) & outcomes.success
 
@@ -116,6 +146,10 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     schedules = np.stack([chosen[t][0] for t in cfg.targets])
     tested = rollout_schedules(ck, physics, cfg.seed, schedules, test, cfg.every)
     free = _free_success(ck, cfg, physics)
+    hits = tested[_reached_any(tested, cfg.targets)].groupby("schedule").episode.first()
+    shown = dict(zip(hits.index, schedule_paths(ck, physics, cfg.seed, schedules[hits.index.to_numpy()],
+                                                 hits.to_numpy(), cfg.every), strict=True)) if len(hits) else {}
+    no_path = {"path": None, "path_handle": None, "path_decisions": None}
     rows = []
     for i, target in enumerate(cfg.targets):
         mine = tested[tested.schedule == i]
@@ -123,8 +157,15 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
                      "fit_success": chosen[target][1], "test_success": float(_reached(mine, target).mean()),
                      "free_success": free[target],
                      "test_routes": mine.route.value_counts().to_json(), "fit_episodes": len(fit),
-                     "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots})
+                     "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots,
+                     "path_episode": int(hits[i]) if i in shown else -1, **shown.get(i, no_path)})
     return pd.DataFrame(rows)
+
+
+def _reached_any(tested: pd.DataFrame, targets: tuple[str, ...]) -> pd.Series:
+    """Rows of the test rollouts (schedule i is target i's) that reached their own target."""
+    wanted = np.asarray(targets, dtype=object)[tested.schedule.to_numpy()]
+    return pd.Series((tested.route.to_numpy() == wanted) & tested.success.to_numpy(), index=tested.index)
 
 
 def _free_success(ck: Checkpoint, cfg: ControlConfig, physics) -> dict[str, float]:
@@ -140,7 +181,8 @@ def free_baseline(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     n_test = cfg.test_episodes[1] - cfg.test_episodes[0]
     return pd.DataFrame([{"target": t, "schedule": "", "fit_success": np.nan, "test_success": np.nan,
                           "free_success": free[t], "test_routes": "", "fit_episodes": 0, "test_episodes": n_test,
-                          "search": "none", "every": cfg.every, "slots": cfg.slots} for t in cfg.targets])
+                          "search": "none", "every": cfg.every, "slots": cfg.slots, "path_episode": -1, "path": None,
+                          "path_handle": None, "path_decisions": None} for t in cfg.targets])
 
 
 def _cem(ck: Checkpoint, cfg: ControlConfig, physics, fit: np.ndarray, K: int) -> dict:

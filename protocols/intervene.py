@@ -53,7 +53,7 @@ from slfm_cli.config import ConfigError
 from slfm_cli.tables import read_table, write_table
 from tasks.avoiding import AvoidingEnv, route_string
 
-from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog
+from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog, per_row
 
 BAND = (-0.30, -0.02)
 PATH_STATES = 4  # per rule, the first matched states whose exact-control rows keep the branch's TCP path
@@ -242,17 +242,6 @@ def plan_branches(ck: Checkpoint, decision_calls: np.ndarray, window: int) -> Br
         iv = Intervention(first_call=first_call, window=window, handle=np.full_like(arm, -1),
                           noise_branch=arm + 1)
     return BranchPlan(K, n_arms, np.repeat(np.arange(n_states), n_arms), first_call, iv)
-
-
-def per_row(log: StepLog, n_rows: int) -> list[np.ndarray]:
-    """Per batch row, its observation after every logged step, in order."""
-    if not log.rows:
-        return [np.zeros((0, 0))] * n_rows
-    row_ids = np.concatenate([r[0] for r in log.rows])
-    obs = np.concatenate([r[3] for r in log.rows])
-    order = np.argsort(row_ids, kind="stable")
-    bounds = np.searchsorted(row_ids[order], np.arange(n_rows + 1))
-    return [obs[order[bounds[i]:bounds[i + 1]]] for i in range(n_rows)]
 
 
 def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physics,

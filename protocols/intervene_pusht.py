@@ -50,12 +50,11 @@ from .intervene import (
     _state_key,
     first_chunks,
     intervention_kind,
-    per_row,
     plan_branches,
     replay_prefix,
     run_protocol,
 )
-from .rollout import CallLog, Rollouts, StepLog
+from .rollout import CallLog, Rollouts, StepLog, per_row
 
 
 @dataclass(frozen=True)

@@ -97,6 +97,18 @@ class StepLog:
     rows: list[tuple[np.ndarray, ...]] = field(default_factory=list)
 
 
+def per_row(log: StepLog, n_rows: int) -> list[np.ndarray]:
+    """Per batch row, its observation after every logged step, in order."""
+    if not log.rows:
+        return [np.zeros((0, 0))] * n_rows
+    row_ids = np.concatenate([r[0] for r in log.rows])
+    obs = np.concatenate([r[3] for r in log.rows])
+    order = np.argsort(row_ids, kind="stable")
+    bounds = np.searchsorted(row_ids[order], np.arange(n_rows + 1))
+    return [obs[order[bounds[i]:bounds[i + 1]]] for i in range(n_rows)]
+
+
+
 @dataclass
 class CallLog:
     """One entry per policy call and row: (episode, call, step, handle, handle entropy, position);

@@ -205,7 +205,9 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
         rows.append({**base, "search": f"ppo (warm start: {warm_start})", "open_loop_schedule": base["schedule"],
                      "open_loop_test_success": base["test_success"], "schedule": "closed loop",
                      "test_success": float(reward[mine].mean()),
-                     "test_routes": pd.Series(routes[mine]).value_counts().to_json()})
+                     "test_routes": pd.Series(routes[mine]).value_counts().to_json(),
+                     # the open-loop schedule's path is not the selector's: no figure path here
+                     "path_episode": -1, "path": None, "path_handle": None, "path_decisions": None})
     timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy,
               "total_s": time.perf_counter() - t0}
     return pd.DataFrame(rows), model, timing

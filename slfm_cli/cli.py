@@ -550,6 +550,11 @@ def sweep(
     intervene_states: Annotated[int, typer.Option(help="avoiding / pusht: also run the protocol (0 = no).")] = 0,
     intervene_methods: Annotated[str, typer.Option(
         help="avoiding: methods the protocol runs for ('all' = every swept method).")] = "all",
+    intervene_window: Annotated[int, typer.Option(help="The protocol's --window (policy calls).")] = 5,
+    intervene_depths: Annotated[str | None, typer.Option(
+        help="avoiding: run the protocol's depth rule at these depths (default: the band rule).")] = None,
+    intervene_entropy_threshold: Annotated[float | None, typer.Option(
+        help="The protocol's --entropy-threshold (default: slfm intervene's).")] = None,
     workers: Annotated[int, typer.Option(help="Local jobs at a time (process pool).")] = 2,
     threads: Annotated[int, typer.Option(help="Torch threads per training job.")] = 1,
     address: Annotated[str | None, typer.Option(help="Ray cluster address; default: the local pool.")] = None,
@@ -587,9 +592,18 @@ def sweep(
         if workers > 1024 or threads > 1024:  # a process pool starts its workers up front
             raise ConfigError("--workers and --threads must lie in [1, 1024]")
         _parse_sets(set_)  # refuse a malformed item before any job starts
+        if intervene_depths is not None:
+            from protocols.intervene import parse_depths
+
+            parse_depths(intervene_depths, "depth")  # refuse bad depths before any training
+        from tasks.avoiding import MAX_STEPS
+
+        if not 1 <= intervene_window <= MAX_STEPS:
+            raise ConfigError(f"--intervene-window must lie in [1, {MAX_STEPS}] (policy calls)")
         runs, results = _output_dir(runs, "--runs"), _output_dir(results, "--results")
         jobs = [SweepJob(task, m, s, runs, results, preset, tuple(set_), episodes, s in with_steps,
-                         intervene_states if m in protocol else 0, threads, data)
+                         intervene_states if m in protocol else 0, intervene_window, intervene_depths,
+                         intervene_entropy_threshold, threads, data)
                 for m in names for s in seed_list]
         codes = run_sweep(jobs, workers, address, cpus_per_job)
     except _known_errors() as exc:

@@ -230,7 +230,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
     if "avoiding_control" in tables:
         from .report_control import control_section
 
-        sections.append(control_section(tables["avoiding_control"]))
+        sections.append(control_section(tables["avoiding_control"], out))
     text = "\n\n".join(s for s in sections if s).strip() + "\n"
     target = out / "report.md"
     tmp = atomic_path(target)

@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
 from .report_avoiding import BACKEND_LABELS, GROUP, LABELS
+from .tables import save_figure
 
 # The paper's selector results on D3IL Avoiding: joint route-and-task success over this many target routes.
 PAPER_BREADTH = {10: 1.0, 15: 0.933, 24: 0.917}
 REACHED = 0.5  # a target counts as reached when its held-out success rate is at least this
 
 
-def control_section(rows: pd.DataFrame) -> str:
+def control_section(rows: pd.DataFrame, out: Path) -> str:
     lines = ["## Route control through the handle (D3IL Avoiding)", "",
              "A selector chooses the handle every `every` policy calls for `slots` slots from the start; the "
              "schedule of each target route is chosen on the fit episodes' streams and evaluated on held-out "
@@ -40,4 +43,73 @@ def control_section(rows: pd.DataFrame) -> str:
                          f"{reached_cell if search != 'none' else '—'} | {fmt(p.test.mean())} | {fmt(p.fit.mean())} "
                          f"| {fmt(p.free.mean())} | {breadth if search != 'none' else '—'} |")
         lines.append("")
+    shown = _figure_run(rows)
+    if shown is not None:
+        route_figure(shown, out / "control_routes.png")
+        first = shown.iloc[0]
+        lines += [f"`control_routes.png`: for {LABELS.get(first.method, first.method)} seed {first.seed} "
+                  f"({first.search} search), one held-out rollout per target that reached it "
+                  f"({int(shown.path.notna().sum())} of {len(shown)} targets), the TCP path coloured by the "
+                  "handle active on each step; circles mark the selector's decisions, grey panels the targets "
+                  "no held-out stream reached.", ""]
     return "\n".join(lines)
+
+
+def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
+    """The (method, seed, search) whose paths the figure shows: SL-FM first, its lowest seed, the most
+    targets with a path."""
+    if "path" not in rows:
+        return None
+    with_paths = rows[rows.path.notna()]
+    if with_paths.empty:
+        return None
+    keys = with_paths.groupby(["method", "seed", "search"], sort=False).size().reset_index(name="n")
+    keys["not_slfm"] = keys.method != "slfm"
+    best = keys.sort_values(["not_slfm", "seed", "n"], ascending=[True, True, False], kind="stable").iloc[0]
+    pick = (rows.method == best.method) & (rows.seed == best.seed) & (rows.search == best.search)
+    return rows[pick & rows[list(GROUP)].eq(with_paths.iloc[0][list(GROUP)]).all(axis=1)]
+
+
+def route_figure(run: pd.DataFrame, target: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle
+
+    from tasks.avoiding import SUCCESS_Y, obstacle_table
+
+    run = run.sort_values("target")
+    n_cols = 6
+    n_rows = -(-len(run) // n_cols)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(2.4 * n_cols, 2.2 * n_rows), squeeze=False)
+    colours = plt.get_cmap("tab10")
+    for ax in axes.flat[len(run):]:
+        ax.set_visible(False)
+    for ax, row in zip(axes.flat, run.itertuples(), strict=False):
+        for _name, x, y, r, _h in obstacle_table(row.l3_radius):
+            ax.add_patch(Circle((y, x), r, color="k"))
+        ax.axvline(SUCCESS_Y, color="g", lw=0.6)
+        if row.path is None or (isinstance(row.path, float) and np.isnan(row.path)):
+            ax.set_facecolor("0.9")
+            ax.set_title(f"{row.target}: not reached", fontsize=8)
+        else:
+            xy = np.asarray(row.path, dtype=np.float64).reshape(-1, 2)
+            pts = xy[:, ::-1]  # (y, x): the robot moves along y, as in the rollout figure
+            handle = np.asarray(row.path_handle)
+            segments = np.stack([pts[:-1], pts[1:]], axis=1)
+            ax.add_collection(LineCollection(segments, colors=[colours(int(h) % 10) for h in handle], lw=1.4))
+            decided = np.asarray(row.path_decisions, dtype=np.int64)
+            ax.scatter(pts[decided, 0], pts[decided, 1], s=14, facecolors="none", edgecolors="k", lw=0.7,
+                       zorder=3)
+            ax.set_title(f"{row.target}: {row.schedule} (test {row.test_success:.2f})", fontsize=8)
+        ax.set_xlim(-0.32, 0.42)
+        ax.set_ylim(0.18, 0.82)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    handles = sorted({int(h) for p in run.path_handle.dropna() for h in p})
+    fig.legend([plt.Line2D([], [], color=colours(h % 10)) for h in handles], [f"handle {h}" for h in handles],
+               loc="lower center", ncol=max(len(handles), 1), fontsize=8, frameon=False)
+    save_figure(fig, target)

@@ -32,6 +32,9 @@ class SweepJob:
     episodes: int = 480  # avoiding: 480 rollouts; pusht: 50 test seeds
     trajectories: bool = True  # avoiding / pusht: also write the per-step table
     intervene_states: int = 0  # 0: no intervention run
+    intervene_window: int = 5
+    intervene_depths: str | None = None  # None: the band rule; else the depth rule at these depths
+    intervene_entropy_threshold: float | None = None  # None: slfm intervene's default
     threads: int = 1
     data: Path | None = None
 
@@ -62,9 +65,14 @@ class SweepJob:
             table = self.results / f"crossing_samples-{self.tag}.parquet"
         out = [(train, None), (deploy, table)]
         if self.intervene_states and self.task in ("avoiding", "pusht"):
+            rule = [] if self.intervene_depths is None else ["--decision", "depth", f"--depths={self.intervene_depths}"]
+            if self.intervene_entropy_threshold is not None:
+                rule += ["--entropy-threshold", str(self.intervene_entropy_threshold)]
+            suffix = "" if self.intervene_depths is None else "-depth"  # as slfm intervene names its table
             out.append(([*_SLFM, "intervene", "--checkpoint", str(self.run_dir), "--out", str(self.results),
-                         "--pairs", "all", "--window", "5", "--states", str(self.intervene_states), "--no-progress",
-                         *data], self.results / f"{self.task}_interventions-{self.tag}.parquet"))
+                         "--pairs", "all", "--window", str(self.intervene_window), "--states",
+                         str(self.intervene_states), *rule, "--no-progress", *data],
+                        self.results / f"{self.task}_interventions-{self.tag}{suffix}.parquet"))
         return out
 
 

@@ -2,11 +2,21 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
 
-from protocols.control import ALL_ROUTES, ControlConfig, control, parse_range, parse_targets, rollout_schedules
+from protocols.control import (
+    ALL_ROUTES,
+    ControlConfig,
+    control,
+    parse_range,
+    parse_targets,
+    rollout_schedules,
+    schedule_paths,
+)
 from protocols.rollout import CallLog, OpenLoopSchedule, Rollouts
 from slfm_cli import checkpoint
 from slfm_cli.config import ConfigError, build
@@ -95,6 +105,29 @@ def test_exhaustive_control_chooses_on_fit_and_tests_on_held_out(cks, physics):
         assert row.fit_success == rate.max()
     again = control(cks["slfm"], cfg, physics)
     pd.testing.assert_frame_equal(table, again)
+    # a target's figure path is a held-out rollout that reached it; unreached targets have none
+    for row in table.itertuples():
+        assert (row.path is not None) == (row.test_success > 0)
+        if row.path is not None:
+            assert 100 <= row.path_episode < 104 and len(row.path) == 2 * (len(row.path_handle) + 1)
+
+
+def test_schedule_paths_follow_the_rollout_and_the_schedule(cks, physics):
+    schedules, episodes, every = np.array([[2, 0], [1, 3]]), np.array([7, 3]), 5
+    shown = schedule_paths(cks["slfm"], physics, 0, schedules, episodes, every)
+    execute = cks["slfm"].cfg.data.execute_steps
+    for i, got in enumerate(shown):
+        per_call = np.repeat(schedules[i:i + 1], every, axis=1).T
+        _, calls = run(cks["slfm"], physics, episodes[i:i + 1], OpenLoopSchedule(per_call))
+        path = np.asarray(got["path"]).reshape(-1, 2)
+        # the position each policy call saw is the path's point at that call's step
+        np.testing.assert_allclose(path[calls.step], calls[["x", "y"]].to_numpy(), atol=1e-6)
+        handle = np.asarray(got["path_handle"])
+        assert len(handle) == len(path) - 1
+        for slot in range(schedules.shape[1]):
+            assert (handle[slot * every * execute:(slot + 1) * every * execute] == schedules[i, slot]).all()
+        starts = [slot * every * execute for slot in range(schedules.shape[1])]
+        assert got["path_decisions"] == [s for s in starts if s < len(handle)]  # slots the episode lived to
 
 
 def test_cem_runs_and_is_repeatable(cks, physics):
@@ -123,10 +156,25 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
                          "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": 1.0,
                          "free_success": np.linspace(0.2, 0.0, 24), "backend": "d3il", "l3_radius": 0.025,
                          "preset": "cpu"})
-    text = control_section(rows)
+    text = control_section(rows, Path("unused"))
     line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
     # 22 of 24 reached; the two failures are the least frequent free routes, so breadth 10 and 15 are full
     assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line
+    assert "control_routes.png" not in text  # tables without paths draw no figure
+
+
+def test_control_report_draws_one_path_per_reached_route(tmp_path):
+    from slfm_cli.report_control import control_section
+
+    path = np.stack([np.full(11, 0.5), np.linspace(-0.28, 0.4, 11)], axis=1).reshape(-1).tolist()
+    rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": ["012", "101"],
+                         "schedule": ["0123", "3210"], "test_success": [0.5, 0.0], "fit_success": 1.0,
+                         "free_success": 0.1, "backend": "d3il", "l3_radius": 0.025, "preset": "cpu",
+                         "path": [path, None], "path_handle": [[0] * 5 + [1] * 5, None],
+                         "path_decisions": [[0, 5], None]})
+    text = control_section(rows, tmp_path)
+    assert (tmp_path / "control_routes.png").stat().st_size > 0
+    assert "(1 of 2 targets)" in text
 
 
 @pytest.mark.parametrize("args,needle", [

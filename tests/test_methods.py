@@ -157,6 +157,14 @@ def test_sweep_jobs_are_the_single_commands(tmp_path):
     assert "--no-trajectories" in deploy and table.name == "avoiding_episodes-slfm-s2.parquet"
     assert intervene_cmd[intervene_cmd.index("--states") + 1] == "100"
     assert iv_table.name == "avoiding_interventions-slfm-s2.parquet"
+    assert intervene_cmd[intervene_cmd.index("--window") + 1] == "5" and "--decision" not in intervene_cmd
+    # the settings sweep's protocol: the depth rule, another window, no entropy threshold
+    depth_job = SweepJob("avoiding", "slfm", 2, tmp_path / "runs", tmp_path / "res", "cpu", (), 480, False, 100,
+                         intervene_window=10, intervene_depths="-0.15,0.03", intervene_entropy_threshold=0.0)
+    _, _, (cmd, table) = depth_job.steps()
+    assert cmd[cmd.index("--window") + 1] == "10" and cmd[cmd.index("--decision") + 1] == "depth"
+    assert "--depths=-0.15,0.03" in cmd and cmd[cmd.index("--entropy-threshold") + 1] == "0.0"
+    assert table.name == "avoiding_interventions-slfm-s2-depth.parquet"  # the name slfm intervene gives it
 
 
 def test_local_sweep_runs_resumes_and_reports(tmp_path):

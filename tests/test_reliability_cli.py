@@ -219,6 +219,15 @@ def test_sweep_refuses_too_many_episodes(tmp_path, monkeypatch):
                  "--episodes")
 
 
+@pytest.mark.parametrize("args,needle", [(["--intervene-depths", "0.03,-0.15"], "--depths"),
+                                         (["--intervene-depths", "0.9"], "--depths"),
+                                         (["--intervene-window", "0"], "--intervene-window")])
+def test_sweep_refuses_a_bad_protocol_setting_before_training(tmp_path, monkeypatch, args, needle):
+    monkeypatch.setattr("slfm_cli.sweep.sweep", lambda *a, **k: pytest.fail("sweep ran"))
+    single_error(invoke("sweep", "--runs", tmp_path / "r", "--results", tmp_path / "s", *args), needle)
+    assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize("option", ["--workers", "--threads"])
 def test_sweep_refuses_a_huge_pool(tmp_path, monkeypatch, option):
     monkeypatch.setattr("slfm_cli.sweep.sweep", lambda *a, **k: pytest.fail("sweep ran"))
