@@ -226,26 +226,39 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
 
 
 def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
-    """The preset whose model/loss/train values a stored config carries ("default", a preset name,
-    or "custom"), so tables made before configs named their preset are labelled too; keys named
-    in `ignore` (besides device and threads) may differ."""
+    """The preset whose model/loss/train values a stored config carries ("default" or a preset
+    name), so tables made before configs named their preset are labelled too. A config that
+    differs from its nearest preset in at most MAX_NAMED_CHANGES values is named by them
+    ("cpu + model.sigma_iso=1.0"), any other is "custom"; keys named in `ignore` (besides device
+    and threads) may differ."""
     if not config:
         return "custom"
     sections = ("model", "loss", "train")
     skipped = ("device", "threads", *ignore)
 
     def values(d):
-        return {s: {k: v for k, v in d.get(s, {}).items() if k not in skipped} for s in sections}
+        return {f"{s}.{k}": v for s in sections for k, v in d.get(s, {}).items() if k not in skipped}
 
-    stored = values(config)
+    stored = json.loads(json.dumps(values(config)))
+    nearest = None
     for name in (None, *PRESETS):
         try:
             candidate = build(config.get("task", "crossing"), config.get("method", "slfm"), 0, task_defaults, name)
         except ConfigError:
             continue
-        if values(json.loads(candidate.to_json())) == json.loads(json.dumps(stored)):
+        base = values(json.loads(candidate.to_json()))
+        changed = sorted(k for k in base.keys() | stored.keys() if base.get(k) != stored.get(k))
+        if not changed:
             return name or "default"
-    return "custom"
+        if nearest is None or len(changed) < len(nearest[1]):
+            nearest = (name or "default", changed)
+    if nearest is None or len(nearest[1]) > MAX_NAMED_CHANGES:
+        return "custom"
+    name, changed = nearest
+    return f"{name} + " + ", ".join(f"{k}={stored.get(k)}" for k in changed)
+
+
+MAX_NAMED_CHANGES = 3
 
 
 def check_seed(seed, what: str = "seed") -> int:

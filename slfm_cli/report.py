@@ -127,6 +127,9 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
         df["l3_radius"] = meta.get("l3_radius", 0.025)
     df["preset"] = preset
     df["execute_steps"] = execute_steps
+    protocol = meta.get("intervene")
+    if isinstance(protocol, dict):  # the protocol's window: tables of different windows never share a row
+        df["window"] = int(protocol.get("window", 5))
     return df
 
 

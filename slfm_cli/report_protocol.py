@@ -24,7 +24,7 @@ CHANGED = {"slfm": "change_handle", "fm": "noise_resample", "z-field": "change_z
 
 def prepare(pairs: pd.DataFrame) -> pd.DataFrame:
     df = pairs.copy()
-    for column, default in (("decision_rule", "band"), ("decision_depth", np.nan)):
+    for column, default in (("decision_rule", "band"), ("decision_depth", np.nan), ("window", 5)):
         if column not in df.columns:  # tables made before decision rules were named
             df[column] = default
     df["route_changed"] = (df.route_a != df.route_b).astype(float)
@@ -105,15 +105,20 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
     header = ["| Method | Intervention | Seeds | Episodes | States | Decision step (median) | Open L1/L2/L3 | Pairs "
               "| Future sep. (m) | Route changed | Both success | Both-succ. route chg. | Route-change split "
               "| Route changed per seed | Chunk gap (mm) |", "|" + "---|" * 15]
-    for (backend, radius, preset), block in df.groupby(GROUP, sort=False):
+    for (backend, radius, preset, window), block in df.groupby([*GROUP, "window"], sort=False):
         for rule in _rule_order(block):
             g_rule = block[block.decision_rule == rule]
+            where = f"{backend}/{preset}/{rule}" + ("" if window == 5 else f"/w{window}")
             lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`, "
-                      f"decision rule `{rule}`", "", *header]
+                      f"window {window}, decision rule `{rule}`", "", *header]
             for (method, kind), g in sorted(g_rule.groupby(["method", "intervention"]), key=lambda x: _rank(x[0])):
-                lines.append(_row(method, kind, g, f"{backend}/{preset}/{rule}"))
+                lines.append(_row(method, kind, g, where))
             lines.append("")
-            lines += _contrasts(g_rule, f"{backend}/{preset}/{rule}")
+            lines += _contrasts(g_rule, where)
+    lines += settings_section(df)
+    # the figures show the main run: the setting (backend, geometry, preset, window) with the most pairs
+    main = df.groupby([*GROUP, "window"], sort=False).size().idxmax()
+    df = df[df[[*GROUP, "window"]].eq(pd.Series(main, index=[*GROUP, "window"])).all(axis=1)]
     if out is not None and df.decision_rule.str.startswith("depth").any():
         figure = out / "intervention_depth.png"
         depth_figure(df[df.decision_rule.str.startswith("depth")], figure)
@@ -126,6 +131,77 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
                   "noise branch); black dot = the TCP one step after the decision; grey = obstacles.", "",
                   f"![branches per decision rule]({figure.name})", ""]
     return "\n".join(lines)
+
+
+def _base_preset(preset: str) -> str:
+    """'cpu + model.sigma_iso=1.0' -> 'cpu': the preset an FM baseline of that setting is trained with."""
+    return preset.split(" + ")[0]
+
+
+def settings_section(df: pd.DataFrame) -> list[str]:
+    """Issue 10's diagnosis: per depth, how the handle's effect moves with the SL-FM setting and window.
+
+    Shown when SL-FM's depth-rule rows span more than one (preset, window). Each SL-FM setting is
+    compared with FM trained with its base preset and intervened with the same window."""
+    depth = df[df.decision_rule.str.startswith("depth")]
+    slfm = depth[depth.method == "slfm"]
+    lines = []
+    for (backend, radius), block in slfm.groupby(["backend", "l3_radius"], sort=False):
+        settings = block.drop_duplicates(["preset", "window"])[["preset", "window"]]
+        if len(settings) < 2:
+            continue
+        fm = depth[(depth.method == "fm") & (depth.backend == backend) & (depth.l3_radius == radius)]
+        lines += [f"### Handle vs noise across settings ({BACKEND_LABELS.get(backend, backend)} backend, L3 radius "
+                  f"{radius:g})", "",
+                  "Route changed after the decision, per SL-FM setting and window: forcing another handle, redrawing "
+                  "the source noise with the handle held, and FM's noise resampling (FM trained with the setting's "
+                  "base preset, same window), with the two contrasts (difference of means, two-level bootstrap 95% "
+                  "interval). *Chunk gap*: mean distance between the two branches' first action chunks (mm): "
+                  "handle / own noise / FM noise.", "",
+                  "| Depth | SL-FM setting | Window | Seeds (SL-FM / FM) | Handle | Own noise | FM noise "
+                  "| Handle − FM noise | Handle − own noise | Chunk gap (mm) |", "|" + "---|" * 10]
+        for rule in _rule_order(block):
+            if block[block.decision_rule == rule].drop_duplicates(["preset", "window"]).shape[0] < 2:
+                continue  # a depth only one setting was run at compares nothing
+            for setting in settings.sort_values(["preset", "window"]).itertuples():
+                mine = block[(block.decision_rule == rule) & (block.preset == setting.preset)
+                             & (block.window == setting.window)]
+                base = fm[(fm.decision_rule == rule) & (fm.preset == _base_preset(setting.preset))
+                          & (fm.window == setting.window)]
+                if mine.empty:
+                    continue
+                lines.append(_setting_row(rule, setting.preset, setting.window, mine, base,
+                                          f"settings/{backend}/{setting.preset}/w{setting.window}/{rule}"))
+        lines.append("")
+    return lines
+
+
+def _setting_row(rule: str, preset: str, window: int, mine: pd.DataFrame, base: pd.DataFrame, where: str) -> str:
+    arms = {"handle": mine[mine.intervention == "change_handle"],
+            "own": mine[mine.intervention == "same_handle_new_noise"],
+            "fm": base[base.intervention == "noise_resample"]}
+    reps = {k: two_level_bootstrap(g.route_changed.to_numpy(float), g.seed.to_numpy(), g.state_id.to_numpy(),
+                                   f"{where}/{k}") for k, g in arms.items() if not g.empty}
+    cells = []
+    for k in arms:
+        if k not in reps:
+            cells.append("—")
+            continue
+        lo, hi = np.percentile(reps[k], [2.5, 97.5])
+        cells.append(f"{arms[k].route_changed.mean():.3f} ({lo:.3f}–{hi:.3f})")
+    for k in ("fm", "own"):
+        if "handle" not in reps or k not in reps:
+            cells.append("—")
+            continue
+        # the two replicate sets come from independent resampling streams
+        lo, hi = np.percentile(reps["handle"] - reps[k], [2.5, 97.5])
+        verdict = "handle more" if lo > 0 else ("noise more" if hi < 0 else "no difference")
+        diff = arms["handle"].route_changed.mean() - arms[k].route_changed.mean()
+        cells.append(f"{diff:+.3f} ({lo:+.3f}–{hi:+.3f}, {verdict})")
+    gaps = " / ".join("—" if g.empty or "first_chunk_gap" not in g or g.first_chunk_gap.isna().all()
+                      else f"{1e3 * g.first_chunk_gap.mean():.2f}" for g in arms.values())
+    return (f"| {rule} | `{preset}` | {window} | {mine.seed.nunique()} / {base.seed.nunique()} | "
+            + " | ".join(cells) + f" | {gaps} |")
 
 
 def branch_figure(df: pd.DataFrame, target: Path) -> None:

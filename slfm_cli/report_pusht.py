@@ -19,7 +19,7 @@ KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_no
 
 def recipe_of(config: dict) -> str:
     """'PRESET, N epochs': the preset whose values the stored config carries apart from the epoch
-    count ('custom' for none), and the epochs it trained for."""
+    count (named changes beside it, or 'custom'; see preset_of), and the epochs it trained for."""
     from tasks.pusht_task import PushTTask
 
     from .config import preset_of

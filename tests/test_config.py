@@ -148,6 +148,25 @@ def test_presets_only_name_real_keys():
         build(task="avoiding", task_defaults=AvoidingTask().defaults(), preset=name)
 
 
+def test_preset_of_names_the_preset_or_the_few_values_changed_from_it():
+    from tasks.avoiding_task import AvoidingTask
+
+    defaults = AvoidingTask().defaults()
+    cpu = json.loads(build(task="avoiding", task_defaults=defaults, preset="cpu").to_json())
+    assert config.preset_of(cpu, defaults) == "cpu"
+    one = json.loads(json.dumps(cpu))
+    one["model"]["sigma_iso"], one["train"]["threads"] = 1.0, 2  # threads never counts
+    assert config.preset_of(one, defaults) == "cpu + model.sigma_iso=1.0"
+    two = json.loads(json.dumps(one))
+    two["loss"]["beta"] = 1.0
+    assert config.preset_of(two, defaults) == "cpu + loss.beta=1.0, model.sigma_iso=1.0"
+    assert config.preset_of(two, defaults, ignore=("beta",)) == "cpu + model.sigma_iso=1.0"
+    many = json.loads(json.dumps(two))
+    many["model"].update(width=32, depth=1)
+    assert config.preset_of(many, defaults) == "custom"
+    assert config.preset_of(None, defaults) == "custom"
+
+
 def test_avoiding_backend_resolution(tmp_path):
     from tasks.avoiding_task import AvoidingTask
 

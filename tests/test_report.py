@@ -135,3 +135,26 @@ def test_depth_rules_contrasts_split_and_figure(tmp_path):
     change = next(line for line in text.splitlines() if "| change_handle |" in line)
     assert "| 0.000 / 1.000 / 0.000 |" in change
     assert (tmp_path / "intervention_depth.png").stat().st_size > 0
+
+
+def test_settings_table_compares_each_setting_with_fm_of_its_base_preset_and_window(tmp_path):
+    """Window 10 makes the handle change every route (noise none); window 5 changes none: never mixed."""
+    parts = []
+    for window, preset, handle_changes in ((5, "cpu", False), (10, "cpu", True), (5, "cpu + model.sigma_iso=1.0",
+                                                                                 True)):
+        for method, kind, changed in (("slfm", "change_handle", handle_changes),
+                                      ("slfm", "same_handle_new_noise", False), ("fm", "noise_resample", False)):
+            if method == "fm" and preset != "cpu":
+                continue  # FM has one run per window; the SL-FM variant is compared with it
+            parts.append(pairs_table(kind, 12, changed, success=True).assign(
+                method=method, decision_depth=0.03, decision_rule="depth>=0.03", window=window, preset=preset))
+    text = intervention_section(pd.concat(parts), tmp_path)
+    assert "preset `cpu`, window 10, decision rule `depth>=0.03`" in text
+    rows = {(line.split("|")[2].strip(), line.split("|")[3].strip()): line for line in text.splitlines()
+            if line.startswith("| depth>=0.03 |")}
+    assert set(rows) == {("`cpu`", "5"), ("`cpu`", "10"), ("`cpu + model.sigma_iso=1.0`", "5")}
+    assert "+1.000 (+1.000–+1.000, handle more)" in rows[("`cpu`", "10")]
+    assert "+0.000 (+0.000–+0.000, no difference)" in rows[("`cpu`", "5")]
+    # the sigma_iso variant is compared with the cpu FM of window 5 (1 seed)
+    assert "| 1 / 1 |" in rows[("`cpu + model.sigma_iso=1.0`", "5")]
+    assert "+1.000 (+1.000–+1.000, handle more)" in rows[("`cpu + model.sigma_iso=1.0`", "5")]
