@@ -525,7 +525,9 @@ def control(
         table.insert(0, "seed", ck.cfg.seed)
         table.insert(0, "method", ck.cfg.method)
         tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}") + suffix
-        tag += "-ppo" if search == "ppo" else ""
+        # one table per search and schedule shape, so runs of another kind never overwrite the default's
+        tag += "" if search in (None, "exhaustive") else f"-{search}"
+        tag += ("" if every == 5 else f"-every{every}") + ("" if slots == 4 else f"-slots{slots}")
         target = write_table(table, out / f"avoiding_control-{tag}.parquet", "avoiding_control", ck.cfg.to_dict(),
                              extra)
     except _known_errors() as exc:

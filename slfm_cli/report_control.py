@@ -25,9 +25,9 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
              "first), beside the paper's selector (100% over 10 routes, 93.3% over 15, 91.7% over 24).", ""]
     for (backend, radius, preset), block in rows.groupby(GROUP, sort=False):
         lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`", "",
-                  "| Method | Search | Seeds | Targets | Reached (held-out) | Test success | Fit success | Free "
-                  "| Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |", "|---|---|---|---|---|---|---|---|---|"]
-        for (method, search), g in block.groupby(["method", "search"]):
+                  "| Method | Search | Slots x calls | Seeds | Targets | Reached (held-out) | Test success "
+                  "| Fit success | Free | Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |", "|" + "---|" * 10]
+        for (method, search, slots, every), g in block.groupby(["method", "search", "slots", "every"]):
             per_seed = []
             for _, s in g.groupby("seed"):
                 order = s.sort_values("free_success", ascending=False, kind="stable")
@@ -39,7 +39,8 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
             breadth = " / ".join("—" if p[n].isna().all() else f"{p[n].mean():.3f}" for n in PAPER_BREADTH)
             reached_cell = ", ".join(f"{int(r)}/{int(t)}" for r, t in zip(p.reached, p.targets, strict=True))
             fmt = lambda v: "—" if np.isnan(v) else f"{v:.3f}"  # noqa: E731
-            lines.append(f"| {LABELS.get(method, method)} | {search} | {len(p)} | {int(p.targets.max())} | "
+            lines.append(f"| {LABELS.get(method, method)} | {search} | {slots} x {every} | {len(p)} | "
+                         f"{int(p.targets.max())} | "
                          f"{reached_cell if search != 'none' else '—'} | {fmt(p.test.mean())} | {fmt(p.fit.mean())} "
                          f"| {fmt(p.free.mean())} | {breadth if search != 'none' else '—'} |")
         lines.append("")
@@ -63,10 +64,11 @@ def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
     with_paths = rows[rows.path.notna()]
     if with_paths.empty:
         return None
-    keys = with_paths.groupby(["method", "seed", "search"], sort=False).size().reset_index(name="n")
+    keys = with_paths.groupby(["method", "seed", "search", "slots", "every"], sort=False).size().reset_index(name="n")
     keys["not_slfm"] = keys.method != "slfm"
     best = keys.sort_values(["not_slfm", "seed", "n"], ascending=[True, True, False], kind="stable").iloc[0]
-    pick = (rows.method == best.method) & (rows.seed == best.seed) & (rows.search == best.search)
+    pick = ((rows.method == best.method) & (rows.seed == best.seed) & (rows.search == best.search)
+            & (rows.slots == best.slots) & (rows.every == best.every))
     return rows[pick & rows[list(GROUP)].eq(with_paths.iloc[0][list(GROUP)]).all(axis=1)]
 
 

@@ -155,11 +155,11 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
     rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": list(ALL_ROUTES),
                          "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": 1.0,
                          "free_success": np.linspace(0.2, 0.0, 24), "backend": "d3il", "l3_radius": 0.025,
-                         "preset": "cpu"})
+                         "preset": "cpu", "slots": 4, "every": 5})
     text = control_section(rows, Path("unused"))
     line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
     # 22 of 24 reached; the two failures are the least frequent free routes, so breadth 10 and 15 are full
-    assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line
+    assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line and "| 4 x 5 |" in line
     assert "control_routes.png" not in text  # tables without paths draw no figure
 
 
@@ -170,7 +170,7 @@ def test_control_report_draws_one_path_per_reached_route(tmp_path):
     rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": ["012", "101"],
                          "schedule": ["0123", "3210"], "test_success": [0.5, 0.0], "fit_success": 1.0,
                          "free_success": 0.1, "backend": "d3il", "l3_radius": 0.025, "preset": "cpu",
-                         "path": [path, None], "path_handle": [[0] * 5 + [1] * 5, None],
+                         "slots": 4, "every": 5, "path": [path, None], "path_handle": [[0] * 5 + [1] * 5, None],
                          "path_decisions": [[0, 5], None]})
     text = control_section(rows, tmp_path)
     assert (tmp_path / "control_routes.png").stat().st_size > 0
@@ -203,11 +203,11 @@ def test_cli_control_writes_one_row_per_target_and_fm_gets_the_free_row(runs, tm
             "--test-episodes", "10-11"]
     result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["slfm"]), *base])
     assert result.exit_code == 0, result.output
-    table = pd.read_parquet(tmp_path / "avoiding_control-slfm-s0.parquet")
+    table = pd.read_parquet(tmp_path / "avoiding_control-slfm-s0-slots1.parquet")
     assert list(table.target) == ["012", "123"] and (table.backend == "pointmass").all()
     single_error(CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), "--search", "cem", *base]),
                  "no handles")
     result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), *base])
     assert result.exit_code == 0, result.output
-    free = pd.read_parquet(tmp_path / "avoiding_control-fm-s0.parquet")
+    free = pd.read_parquet(tmp_path / "avoiding_control-fm-s0-slots1.parquet")
     assert (free.search == "none").all() and free.test_success.isna().all() and free.free_success.notna().all()

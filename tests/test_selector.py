@@ -114,7 +114,7 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
     for out in ("a", "b"):
         result = runner.invoke(app, [*args, "--out", str(tmp_path / out)])
         assert result.exit_code == 0, result.output
-        table, meta = read_table(tmp_path / out / "avoiding_control-slfm-s0-ppo.parquet")
+        table, meta = read_table(tmp_path / out / "avoiding_control-slfm-s0-ppo-every3.parquet")
         tables.append(table)
         assert meta["ppo"]["timesteps"] == 64 and meta["timing"]["bc_accuracy"] >= 0
     assert tables[0].equals(tables[1])
