@@ -1,8 +1,15 @@
-"""Where a result came from: git commit and package versions."""
+"""Where a result came from: git commit, package versions and the machine.
+
+The machine matters: CPU kernels are chosen by instruction set (torch's dispatch level), so a
+training run repeats bit for bit on one kind of CPU but not across kinds (measured: SL-FM seed 0
+retrained on an AVX2 AMD EPYC deploys to 0.877 success against 0.856 from the Sapphire Rapids
+machine that made the committed table; a given checkpoint's rollouts are unaffected by thread
+count and batch composition)."""
 
 from __future__ import annotations
 
 import functools
+import platform
 import subprocess
 from importlib import metadata
 from pathlib import Path
@@ -39,5 +46,19 @@ def versions() -> dict[str, str]:
     return found
 
 
+@functools.cache
+def machine() -> dict[str, str]:
+    """The CPU model and the instruction-set level torch's CPU kernels dispatch on."""
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"cpu": model, "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def stamp() -> dict[str, object]:
-    return {"commit": git_commit(), "versions": versions()}
+    return {"commit": git_commit(), "versions": versions(), "machine": machine()}

@@ -29,3 +29,12 @@ def test_dirty_means_code_not_results(tmp_path):
 
 def test_outside_a_checkout(tmp_path):
     assert git_commit.__wrapped__(tmp_path) == "unknown"
+
+
+def test_stamp_names_the_machine_kernels_dispatch_on():
+    import torch
+
+    from slfm_cli.provenance import stamp
+
+    got = stamp()["machine"]
+    assert got["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability() and got["cpu"]
