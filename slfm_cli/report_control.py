@@ -114,4 +114,4 @@ def route_figure(run: pd.DataFrame, target: Path) -> None:
     handles = sorted({int(h) for p in run.path_handle.dropna() for h in p})
     fig.legend([plt.Line2D([], [], color=colours(h % 10)) for h in handles], [f"handle {h}" for h in handles],
                loc="lower center", ncol=max(len(handles), 1), fontsize=8, frameon=False)
-    save_figure(fig, target)
+    save_figure(fig, target, rect=(0, 0.04, 1, 1))  # room for the legend under the panels
