@@ -34,6 +34,7 @@ from .rollout import CallLog, OpenLoopSchedule, Rollouts, StepLog, per_row
 
 ALL_ROUTES = tuple(f"{a}{b}{c}" for a in range(2) for b in range(3) for c in range(4))
 SEARCHES = ("exhaustive", "cem")
+NO_PATH = {"path_episode": -1, "path": None, "path_handle": None, "path_decisions": None}  # rows with no figure path
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,6 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     hits = tested[_reached_any(tested, cfg.targets)].groupby("schedule").episode.first()
     shown = dict(zip(hits.index, schedule_paths(ck, physics, cfg.seed, schedules[hits.index.to_numpy()],
                                                  hits.to_numpy(), cfg.every), strict=True)) if len(hits) else {}
-    no_path = {"path": None, "path_handle": None, "path_decisions": None}
     rows = []
     for i, target in enumerate(cfg.targets):
         mine = tested[tested.schedule == i]
@@ -158,7 +158,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
                      "free_success": free[target],
                      "test_routes": mine.route.value_counts().to_json(), "fit_episodes": len(fit),
                      "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots,
-                     "path_episode": int(hits[i]) if i in shown else -1, **shown.get(i, no_path)})
+                     **({"path_episode": int(hits[i]), **shown[i]} if i in shown else NO_PATH)})
     return pd.DataFrame(rows)
 
 
@@ -181,8 +181,7 @@ def free_baseline(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     n_test = cfg.test_episodes[1] - cfg.test_episodes[0]
     return pd.DataFrame([{"target": t, "schedule": "", "fit_success": np.nan, "test_success": np.nan,
                           "free_success": free[t], "test_routes": "", "fit_episodes": 0, "test_episodes": n_test,
-                          "search": "none", "every": cfg.every, "slots": cfg.slots, "path_episode": -1, "path": None,
-                          "path_handle": None, "path_decisions": None} for t in cfg.targets])
+                          "search": "none", "every": cfg.every, "slots": cfg.slots, **NO_PATH} for t in cfg.targets])
 
 
 def _cem(ck: Checkpoint, cfg: ControlConfig, physics, fit: np.ndarray, K: int) -> dict:

@@ -108,7 +108,6 @@ def per_row(log: StepLog, n_rows: int) -> list[np.ndarray]:
     return [obs[order[bounds[i]:bounds[i + 1]]] for i in range(n_rows)]
 
 
-
 @dataclass
 class CallLog:
     """One entry per policy call and row: (episode, call, step, handle, handle entropy, position);

@@ -22,7 +22,7 @@ import pandas as pd
 from slfm_cli.checkpoint import Checkpoint
 from slfm_cli.config import ConfigError
 
-from .control import ControlConfig, control
+from .control import NO_PATH, ControlConfig, control
 from .rollout import RolloutState
 from .selector import SelectorBatch
 
@@ -206,8 +206,7 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
                      "open_loop_test_success": base["test_success"], "schedule": "closed loop",
                      "test_success": float(reward[mine].mean()),
                      "test_routes": pd.Series(routes[mine]).value_counts().to_json(),
-                     # the open-loop schedule's path is not the selector's: no figure path here
-                     "path_episode": -1, "path": None, "path_handle": None, "path_decisions": None})
+                     **NO_PATH})  # the open-loop schedule's path is not the selector's
     timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy,
               "total_s": time.perf_counter() - t0}
     return pd.DataFrame(rows), model, timing

@@ -57,19 +57,18 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
 
 
 def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
-    """The (method, seed, search) whose paths the figure shows: SL-FM first, its lowest seed, the most
-    targets with a path."""
+    """The run (setting, method, seed, search, schedule shape) whose paths the figure shows: SL-FM
+    first, its lowest seed, the most targets with a path."""
     if "path" not in rows:
         return None
     with_paths = rows[rows.path.notna()]
     if with_paths.empty:
         return None
-    keys = with_paths.groupby(["method", "seed", "search", "slots", "every"], sort=False).size().reset_index(name="n")
+    run_keys = [*GROUP, "method", "seed", "search", "slots", "every"]
+    keys = with_paths.groupby(run_keys, sort=False).size().reset_index(name="n")
     keys["not_slfm"] = keys.method != "slfm"
     best = keys.sort_values(["not_slfm", "seed", "n"], ascending=[True, True, False], kind="stable").iloc[0]
-    pick = ((rows.method == best.method) & (rows.seed == best.seed) & (rows.search == best.search)
-            & (rows.slots == best.slots) & (rows.every == best.every))
-    return rows[pick & rows[list(GROUP)].eq(with_paths.iloc[0][list(GROUP)]).all(axis=1)]
+    return rows[rows[run_keys].eq(best[run_keys]).all(axis=1)]
 
 
 def route_figure(run: pd.DataFrame, target: Path) -> None:

@@ -89,7 +89,7 @@ def mi_table(episodes: pd.DataFrame) -> pd.DataFrame:
             per_seed.append(seed_curves(g, int(g.execute_steps.iloc[0]), f"report/mi/{'/'.join(map(str, key))}/{seed}"))
         for name in TARGETS:
             stack = np.stack([c[name] for c in per_seed])  # seeds x steps x replicates
-            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)  # steps no seed's episodes reach stay NaN
                 mean = np.nanmean(stack, axis=0) if np.isfinite(stack).any() else stack[0]
             for step in range(MAX_STEP + 1):

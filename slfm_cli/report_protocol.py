@@ -190,14 +190,8 @@ def _setting_row(rule: str, preset: str, window: int, mine: pd.DataFrame, base: 
         lo, hi = np.percentile(reps[k], [2.5, 97.5])
         cells.append(f"{arms[k].route_changed.mean():.3f} ({lo:.3f}–{hi:.3f})")
     for k in ("fm", "own"):
-        if "handle" not in reps or k not in reps:
-            cells.append("—")
-            continue
-        # the two replicate sets come from independent resampling streams
-        lo, hi = np.percentile(reps["handle"] - reps[k], [2.5, 97.5])
-        verdict = "handle more" if lo > 0 else ("noise more" if hi < 0 else "no difference")
-        diff = arms["handle"].route_changed.mean() - arms[k].route_changed.mean()
-        cells.append(f"{diff:+.3f} ({lo:+.3f}–{hi:+.3f}, {verdict})")
+        cells.append("—" if "handle" not in reps or k not in reps else _contrast_cell(
+            arms["handle"].route_changed.mean(), reps["handle"], arms[k].route_changed.mean(), reps[k]))
     gaps = " / ".join("—" if g.empty or "first_chunk_gap" not in g or g.first_chunk_gap.isna().all()
                       else f"{1e3 * g.first_chunk_gap.mean():.2f}" for g in arms.values())
     return (f"| {rule} | `{preset}` | {window} | {mine.seed.nunique()} / {base.seed.nunique()} | "
@@ -271,6 +265,14 @@ def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:
             f"{gap} |")
 
 
+def _contrast_cell(mean_a: float, reps_a: np.ndarray, mean_b: float, reps_b: np.ndarray) -> str:
+    """'diff (lo–hi, verdict)': the difference of two means with the 95% interval of their bootstrap
+    replicates' difference (the two replicate sets come from independent streams of resampling draws)."""
+    lo, hi = np.percentile(reps_a - reps_b, [2.5, 97.5])
+    verdict = "handle more" if lo > 0 else ("noise more" if hi < 0 else "no difference")
+    return f"{mean_a - mean_b:+.3f} ({lo:+.3f}–{hi:+.3f}, {verdict})"
+
+
 def _contrasts(g: pd.DataFrame, where: str) -> list[str]:
     """How much more the handle changes routes than resampling noise does (difference of means, 95% interval)."""
     def reps(method, kind, metric):
@@ -290,10 +292,7 @@ def _contrasts(g: pd.DataFrame, where: str) -> list[str]:
             a, b = reps("slfm", "change_handle", metric), reps(other_method, other_kind, metric)
             if a is None or b is None:
                 break
-            # the two sets of replicates come from independent streams of resampling draws
-            lo, hi = np.percentile(a[1] - b[1], [2.5, 97.5])
-            verdict = "handle more" if lo > 0 else ("noise more" if hi < 0 else "no difference")
-            cells.append(f"{a[0] - b[0]:+.3f} ({lo:+.3f}–{hi:+.3f}, {verdict})")
+            cells.append(_contrast_cell(a[0], a[1], b[0], b[1]))
         if len(cells) == 2:
             rows.append(f"| {label} | {cells[0]} | {cells[1]} |")
     if not rows:

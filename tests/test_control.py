@@ -211,3 +211,17 @@ def test_cli_control_writes_one_row_per_target_and_fm_gets_the_free_row(runs, tm
     assert result.exit_code == 0, result.output
     free = pd.read_parquet(tmp_path / "avoiding_control-fm-s0-slots1.parquet")
     assert (free.search == "none").all() and free.test_success.isna().all() and free.free_success.notna().all()
+
+
+def test_control_figure_shows_one_whole_run_even_when_another_setting_comes_first(tmp_path):
+    from slfm_cli.report_control import control_section
+
+    path = np.stack([np.full(3, 0.5), np.linspace(-0.28, 0.4, 3)], axis=1).reshape(-1).tolist()
+    common = {"search": "exhaustive", "test_success": 0.5, "fit_success": 1.0, "free_success": 0.1, "slots": 4,
+              "every": 5, "l3_radius": 0.025, "preset": "cpu", "path_handle": [[0, 1]], "path_decisions": [[0]]}
+    rows = pd.concat([pd.DataFrame({**common, "method": "z-field", "seed": 0, "backend": "pointmass",
+                                    "target": "012", "schedule": "0", "path": [path]}),
+                      pd.DataFrame({**common, "method": "slfm", "seed": 0, "backend": "d3il",
+                                    "target": "101", "schedule": "1", "path": [path]})], ignore_index=True)
+    text = control_section(rows, tmp_path)
+    assert "for SL-FM seed 0 (exhaustive search)" in text and "(1 of 1 targets)" in text
