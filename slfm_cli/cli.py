@@ -364,6 +364,43 @@ def intervene(
     typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
 
 
+@app.command()
+def sources(
+    checkpoint: Annotated[Path, typer.Option(help="Checkpoint file or run folder (a method with handles).")],
+    out: Annotated[Path, typer.Option(help="Folder for the per-state table.", **OutOpt)],
+    states: Annotated[int, typer.Option(help="Training states, spread evenly over the dataset (1 to 100000).")
+                      ] = 512,
+    task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
+    data: DataOpt = None,
+) -> None:
+    """Source separation: how far forcing another handle moves the source point, against a noise redraw."""
+    try:
+        from protocols.sources import source_pairs, state_rows
+        from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.config import ConfigError
+        from slfm_cli.tables import write_table
+        from tasks.registry import get_task
+
+        if not 1 <= states <= 100_000:
+            raise ConfigError(f"--states must lie in [1, 100000], got {states}")
+        ck = ck_mod.load(checkpoint, expect_task=task)
+        if not ck.policy.has_handles:
+            raise ConfigError(f"{ck.cfg.method} has no handles: its source is one component, nothing to compare")
+        dataset = get_task(ck.cfg.task).dataset(ck.cfg, data)
+        table = source_pairs(ck, dataset.obs, state_rows(len(dataset), states))
+        if ck.cfg.task == "avoiding":  # the backend the checkpoint was trained for labels its report rows
+            from tasks.avoiding import evaluation_backend
+
+            table["backend"], table["l3_radius"] = evaluation_backend(ck.cfg.env.backend, ck.cfg.env.l3_radius)
+        target = _output_dir(out, "--out") / f"{ck.cfg.task}_sources-{ck.cfg.method}-s{ck.cfg.seed}.parquet"
+        write_table(table, target, f"{ck.cfg.task}_sources", ck.cfg.to_dict(), {"checkpoint": str(checkpoint)})
+    except _known_errors() as exc:
+        _fail(str(exc))
+    ratio = (table.handle_shift_rms / table.noise_shift_rms).mean()
+    typer.echo(f"{table.state.nunique()} states x {len(table) // table.state.nunique()} pairs: handle shift / noise "
+               f"shift {ratio:.3f} -> {target}")
+
+
 def _intervene_pusht(ck, out, pairs, window, states, near, candidates, chunk, seed, first_seed,
                      min_prefix_calls, progress) -> None:
     try:

@@ -222,6 +222,12 @@ def build_report(dirs: list[Path], out: Path) -> str:
         from .report_protocol import intervention_section
 
         sections.append(intervention_section(tables["avoiding_interventions"], out))
+    if "avoiding_sources" in tables:
+        from .report_avoiding import GROUP
+        from .report_sources import sources_section
+
+        sections.append(sources_section(tables["avoiding_sources"], tables.get("avoiding_interventions"), GROUP,
+                                        "D3IL Avoiding"))
     if "pusht_episodes" in tables:
         from .report_pusht import pusht_section
 
@@ -230,6 +236,10 @@ def build_report(dirs: list[Path], out: Path) -> str:
         from .report_pusht import pusht_intervention_section
 
         sections.append(pusht_intervention_section(tables["pusht_interventions"], out))
+    if "pusht_sources" in tables:
+        from .report_sources import sources_section
+
+        sections.append(sources_section(tables["pusht_sources"], None, ["recipe"], "PushT"))
     if "avoiding_control" in tables:
         from .report_control import control_section
 
