@@ -290,3 +290,15 @@ def test_intervene_refuses_avoiding_options_and_bad_near(tiny_runs, tmp_path):
                                  "--out", str(tmp_path)])
     assert result.exit_code == 1 and "trained on task 'pusht', not 'avoiding'" in result.output
     assert not list(tmp_path.glob("*.parquet"))
+
+
+def test_sources_and_their_report_section(tiny_runs, tmp_path):
+    result = runner.invoke(app, ["sources", "--checkpoint", str(tiny_runs / "slfm"), "--out", str(tmp_path),
+                                 "--states", "12"])
+    assert result.exit_code == 0, result.output
+    from slfm_cli.report import build_report
+
+    text = build_report([tmp_path], tmp_path)
+    rows = [line for line in text.split("## Source separation of the handles (PushT)")[1].splitlines()
+            if line.startswith("| SL-FM")]
+    assert len(rows) == 1 and "| 1 | 12 |" in rows[0]
