@@ -227,7 +227,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
         from .report_sources import sources_section
 
         sections.append(sources_section(tables["avoiding_sources"], tables.get("avoiding_interventions"), GROUP,
-                                        "D3IL Avoiding"))
+                                        "D3IL Avoiding", out))
     if "pusht_episodes" in tables:
         from .report_pusht import pusht_section
 

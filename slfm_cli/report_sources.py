@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pandas as pd
 
 from .report_avoiding import BACKEND_LABELS, LABELS
-from .report_protocol import METHOD_ORDER, prepare
+from .report_protocol import METHOD_ORDER, interval, prepare
+from .tables import save_figure
 
 COLUMNS = ("sigma", "mean_gap", "handle_shift_rms", "noise_shift_rms", "ratio", "lift_gap")
 
@@ -30,7 +33,8 @@ def _chunk_ratios(pairs: pd.DataFrame | None, method: str, keys: dict) -> str:
     return "; ".join(cells) or "—"
 
 
-def sources_section(sources: pd.DataFrame, pairs: pd.DataFrame | None, group: list[str], title: str) -> str:
+def sources_section(sources: pd.DataFrame, pairs: pd.DataFrame | None, group: list[str], title: str,
+                    out: Path | None = None) -> str:
     """One row per (method, setting): per-seed means over states and handle pairs, mean ± s.d. over seeds.
 
     `group` names the columns a row never mixes (e.g. backend, radius, preset); the protocol's
@@ -62,4 +66,79 @@ def sources_section(sources: pd.DataFrame, pairs: pd.DataFrame | None, group: li
                          f"{g.groupby('seed').state.nunique().min()} | "
                          + " | ".join(_cell(per_seed[c]) for c in COLUMNS)
                          + f" | {_chunk_ratios(pairs, method, keys)} |")
-    return "\n".join(lines) + "\n"
+    lines.append("")
+    if out is not None and pairs is not None:
+        points = _figure_points(df, pairs, group)
+        handle = points[points.arm == "handle"]
+        if not handle.empty and handle.groupby("rule").setting.nunique().max() >= 2:
+            figure = out / "source_separation.png"
+            separation_figure(points, figure)
+            lines += ["Route changed after the decision against the source separation, one point per SL-FM setting "
+                      "(window 5, depth rules; 95% two-level bootstrap intervals): forcing another handle and "
+                      "redrawing the noise with the handle held; FM's noise resampling of the base preset as a "
+                      "line.", "", f"![route change against source separation]({figure.name})", ""]
+    return "\n".join(lines)
+
+
+def _figure_points(sources: pd.DataFrame, pairs: pd.DataFrame, group: list[str]) -> pd.DataFrame:
+    """Per SL-FM setting with both tables and depth rule: the source ratio and the protocol's rates."""
+    depth = pairs[pairs.decision_rule.str.startswith("depth") & (pairs.window == 5)]
+    ratios = sources[sources.method == "slfm"].groupby([*group, "seed"]).ratio.mean().groupby(group).mean()
+    rows = []
+    for keys, ratio in ratios.items():
+        keys = dict(zip(group, keys if isinstance(keys, tuple) else (keys,), strict=True))
+        mine = depth[(depth.method == "slfm") & depth[list(keys)].eq(pd.Series(keys)).all(axis=1)]
+        base = {**keys, "preset": str(keys.get("preset", "")).split(" + ")[0]}
+        fm = depth[(depth.method == "fm") & depth[list(base)].eq(pd.Series(base)).all(axis=1)]
+        for rule, g in mine.groupby("decision_rule"):
+            for arm, rows_of in (("handle", g[g.intervention == "change_handle"]),
+                                 ("own noise", g[g.intervention == "same_handle_new_noise"]),
+                                 ("FM noise", fm[(fm.decision_rule == rule) & (fm.intervention == "noise_resample")])):
+                if rows_of.empty:
+                    continue
+                v = rows_of.route_changed.to_numpy(float)
+                lo, hi = interval(v, rows_of.seed.to_numpy(), rows_of.state_id.to_numpy(),
+                                  f"sources/{keys}/{rule}/{arm}")
+                rows.append({"setting": str(keys.get("preset", keys)), "rule": rule, "arm": arm, "ratio": ratio,
+                             "mean": v.mean(), "lo": lo, "hi": hi})
+    return pd.DataFrame(rows, columns=["setting", "rule", "arm", "ratio", "mean", "lo", "hi"])
+
+
+def separation_figure(points: pd.DataFrame, target: Path) -> None:
+    import matplotlib
+    import matplotlib.ticker
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    counts = points[points.arm == "handle"].groupby("rule").setting.nunique()
+    rules = sorted(counts[counts >= 2].index)  # a depth only one setting was run at shows no relation
+    fig, axes = plt.subplots(1, len(rules), figsize=(5 * len(rules), 3.8), squeeze=False)
+    style = {"handle": ("tab:blue", "o"), "own noise": ("tab:orange", "s"), "FM noise": ("tab:green", "^")}
+    for ax, rule in zip(axes[0], rules, strict=True):
+        g = points[points.rule == rule]
+        for arm, (colour, marker) in style.items():
+            d = g[g.arm == arm].sort_values("ratio")
+            if d.empty:
+                continue
+            if arm == "FM noise":  # one FM per base preset: its rate as a level, not a curve
+                for i, (base, b) in enumerate(d.groupby(d.setting.str.split(" + ", regex=False).str[0], sort=True)):
+                    ax.axhline(b["mean"].iloc[0], color=colour, lw=1, ls="--", label=arm if i == 0 else None)
+                    ax.annotate(f"FM ({base})", (1, b["mean"].iloc[0]), xycoords=("axes fraction", "data"),
+                                fontsize=6, ha="right", va="bottom", color=colour)
+                continue
+            ax.errorbar(d.ratio, d["mean"], yerr=[d["mean"] - d.lo, d.hi - d["mean"]], color=colour, marker=marker,
+                        ls="none", capsize=3, label=arm)
+        for setting, d in g[g.arm == "handle"].groupby("setting"):
+            ax.annotate(setting.replace("cpu + ", ""), (d.ratio.iloc[0], d["mean"].iloc[0]), fontsize=6,
+                        xytext=(3, 4), textcoords="offset points")
+        ax.set_xscale("log")
+        ticks = [t for t in (0.1, 0.2, 0.5, 1, 2, 5, 10) if g.ratio.min() / 1.5 <= t <= g.ratio.max() * 1.5]
+        ax.set_xticks(ticks, [f"{t:g}" for t in ticks])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+        ax.set_xlabel("source shift: handle / noise redraw")
+        ax.set_ylabel("route changed")
+        ax.set_title(rule)
+        ax.set_ylim(0, 1)
+    axes[0][0].legend(fontsize=8)
+    save_figure(fig, target)

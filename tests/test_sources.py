@@ -153,3 +153,34 @@ def test_chunk_gap_ratio_beside_the_source_ratio():
     assert "| 1.000 |" in rows[0]  # (1/2 + 3/2) / 2
     assert "depth>=0: 0.75; depth>=0.1: 0.25" in rows[0]
     assert "| 0.250 |" in rows[1] and "depth>=0: 1.00; depth>=0.1: 1.00" in rows[1]
+
+
+def test_separation_figure_points_pair_each_setting_with_its_protocol_rows(tmp_path):
+    from slfm_cli.report_protocol import prepare
+    from slfm_cli.report_sources import _figure_points, sources_section
+
+    keys = {"backend": "d3il", "l3_radius": 0.025}
+    sources = pd.DataFrame({"method": "slfm", "seed": 0, "state": [0, 1, 0, 1], "handle_a": 0, "handle_b": 1,
+                            "sigma_a": 0.5, "sigma_b": 0.5, "mean_gap": 1.0, "lift_gap": 1.4,
+                            "handle_shift_rms": [1.0, 3.0, 0.4, 0.4], "noise_shift_rms": 2.0,
+                            "preset": ["cpu", "cpu", "cpu + model.sigma_iso=1.0", "cpu + model.sigma_iso=1.0"], **keys})
+
+    def arm(method, kind, preset, changed):
+        return pd.DataFrame({"method": method, "seed": 0, "state_id": range(4), "intervention": kind,
+                             "decision_rule": "depth>=0", "route_a": "000", "first_chunk_gap": 0.001,
+                             "route_b": ["001" if i < changed else "000" for i in range(4)], "success_a": True,
+                             "success_b": True, "preset": preset, "window": 5, **keys})
+    iso = "cpu + model.sigma_iso=1.0"
+    pairs = pd.concat([arm("slfm", "change_handle", "cpu", 3), arm("slfm", "same_handle_new_noise", "cpu", 2),
+                       arm("slfm", "change_handle", iso, 1), arm("fm", "noise_resample", "cpu", 2),
+                       arm("slfm", "change_handle", "cpu", 0).assign(window=10)])  # another window: not a point
+    group = ["backend", "l3_radius", "preset"]
+    points = _figure_points(sources.assign(ratio=sources.handle_shift_rms / sources.noise_shift_rms),
+                            prepare(pairs), group).set_index(["setting", "arm"])
+    assert points.loc[("cpu", "handle"), "mean"] == 0.75 and points.loc[("cpu", "handle"), "ratio"] == 1.0
+    assert points.loc[("cpu", "own noise"), "mean"] == 0.5
+    assert points.loc[("cpu + model.sigma_iso=1.0", "handle"), "mean"] == 0.25
+    assert points.loc[("cpu + model.sigma_iso=1.0", "FM noise"), "mean"] == 0.5  # FM of the base preset
+    assert points.loc[("cpu + model.sigma_iso=1.0", "handle"), "ratio"] == pytest.approx(0.2)
+    text = sources_section(sources, pairs, group, "test", tmp_path)
+    assert (tmp_path / "source_separation.png").stat().st_size > 0 and "source_separation.png" in text
