@@ -37,6 +37,7 @@ def source_pairs(ck: Checkpoint, obs: np.ndarray, rows: np.ndarray) -> pd.DataFr
     mu, sigma, tau, pi = (t.double().numpy() for t in (src.mu, src.sigma, src.tau, src.log_pi.exp()))
     f32 = np.float32  # stored in single precision: the table is a diagnostic, kept small
     d_a = mu.shape[2]
+    entropy = -(pi * np.log(np.clip(pi, 1e-300, None))).sum(axis=1) / np.log(policy.n_handles)
     lift_scale = ck.cfg.model.lift_scale
     frames = []
     for a in range(policy.n_handles):
@@ -44,12 +45,12 @@ def source_pairs(ck: Checkpoint, obs: np.ndarray, rows: np.ndarray) -> pd.DataFr
             mean_gap = np.linalg.norm(mu[:, b] - mu[:, a], axis=1)
             handle_shift = np.sqrt(mean_gap**2 + d_a * (sigma[:, b] - sigma[:, a]) ** 2)
             frames.append(pd.DataFrame({
-                "state": rows, "handle_a": a, "handle_b": b, "pi_a": pi[:, a], "pi_b": pi[:, b],
+                "state": rows, "pi_entropy": entropy, "handle_a": a, "handle_b": b, "pi_a": pi[:, a], "pi_b": pi[:, b],
                 "sigma_a": sigma[:, a], "sigma_b": sigma[:, b], "mean_gap": mean_gap,
                 "lift_gap": lift_scale * np.linalg.norm(tau[:, b] - tau[:, a], axis=1),  # 0 without a lift
                 "handle_shift_rms": handle_shift,
                 "noise_shift_rms": np.sqrt(d_a * (sigma[:, a] ** 2 + sigma[:, b] ** 2)),
-            }).astype({c: f32 for c in ("pi_a", "pi_b", "sigma_a", "sigma_b", "mean_gap", "lift_gap",
+            }).astype({c: f32 for c in ("pi_entropy", "pi_a", "pi_b", "sigma_a", "sigma_b", "mean_gap", "lift_gap",
                                         "handle_shift_rms", "noise_shift_rms")}))
     df = pd.concat(frames, ignore_index=True)
     df.insert(0, "seed", ck.cfg.seed)

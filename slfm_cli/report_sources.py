@@ -10,7 +10,7 @@ from .report_avoiding import BACKEND_LABELS, LABELS
 from .report_protocol import METHOD_ORDER, interval, prepare
 from .tables import save_figure
 
-COLUMNS = ("sigma", "mean_gap", "handle_shift_rms", "noise_shift_rms", "ratio", "lift_gap")
+COLUMNS = ("pi_entropy", "sigma", "mean_gap", "handle_shift_rms", "noise_shift_rms", "ratio", "lift_gap")
 
 
 def _cell(per_seed: pd.Series, digits: int = 3) -> str:
@@ -48,13 +48,14 @@ def sources_section(sources: pd.DataFrame, pairs: pd.DataFrame | None, group: li
              "handle with the same noise moves the source's action part by sqrt(|mu_b - mu_a|^2 + d_a (sigma_b - "
              "sigma_a)^2) (root mean square over the noise), redrawing the noise with the handle held moves it by "
              "sigma sqrt(2 d_a); *Handle / noise* is their ratio (mean over states and pairs), in normalised action "
-             "units before the field maps either. *Lift shift*: lambda |tau_b - tau_a|, the part of the handle's "
+             "units before the field maps either. *H(pi) / ln K*: the normalised entropy of the handle weights (0: one "
+             "handle takes all; 1: uniform). *Lift shift*: lambda |tau_b - tau_a|, the part of the handle's "
              "move that only the field's lifted input sees. *Chunk gap ratio*: the same comparison after the "
              "field, from the same-prefix protocol's first action chunks (handle change / own-noise redraw) of "
              "the same method and setting, where the report has them; the two tables come from the same recipe, "
              "from the same trained instances only where their checkpoints agree. Mean ± s.d. over seeds.", "",
-             "| Method | Setting | Seeds | States | Source scale sigma | Mean gap | Handle shift | Noise shift "
-             "| Handle / noise | Lift shift | Chunk gap ratio (protocol) |", "|" + "---|" * 11]
+             "| Method | Setting | Seeds | States | H(pi) / ln K | Source scale sigma | Mean gap | Handle shift "
+             "| Noise shift | Handle / noise | Lift shift | Chunk gap ratio (protocol) |", "|" + "---|" * 12]
     order = {m: i for i, m in enumerate(reversed(METHOD_ORDER))}
     for keys, block in df.groupby(group, sort=True):
         keys = dict(zip(group, keys if isinstance(keys, tuple) else (keys,), strict=True))

@@ -86,6 +86,10 @@ def test_table_invariants(runs):
     assert (table.handle_shift_rms >= table.mean_gap - 1e-6).all()
     assert (table.sigma_a >= ck.cfg.model.sigma_min - 1e-6).all()
     assert table.equals(source_pairs(ck, obs, state_rows(len(obs), 16)))  # no hidden draws
+    for _, g in table.groupby("state"):  # the entropy of the weights the pairs list (all K appear in them)
+        pi = pd.concat([g.set_index("handle_a").pi_a, g.set_index("handle_b").pi_b]).groupby(level=0).first()
+        assert pi.sum() == pytest.approx(1.0, abs=1e-5)
+        assert g.pi_entropy.iloc[0] == pytest.approx(-(pi * np.log(pi)).sum() / np.log(K), abs=1e-5)
 
 
 def test_fixed_scale_and_no_lift(runs):
@@ -138,7 +142,7 @@ def test_chunk_gap_ratio_beside_the_source_ratio():
 
     keys = {"backend": "d3il", "l3_radius": 0.025, "preset": "cpu"}
     sources = pd.DataFrame({"method": "slfm", "seed": 0, "state": [0, 1], "handle_a": 0, "handle_b": 1,
-                            "sigma_a": 0.5, "sigma_b": 0.5, "mean_gap": [1.0, 3.0], "lift_gap": 1.4,
+                            "pi_entropy": 0.5, "sigma_a": 0.5, "sigma_b": 0.5, "mean_gap": [1.0, 3.0], "lift_gap": 1.4,
                             "handle_shift_rms": [1.0, 3.0], "noise_shift_rms": 2.0, **keys})
     pairs = pd.DataFrame({"method": "slfm", "seed": 0, "state_id": [0, 0, 1, 1],
                           "intervention": ["change_handle", "same_handle_new_noise"] * 2,
@@ -161,7 +165,7 @@ def test_separation_figure_points_pair_each_setting_with_its_protocol_rows(tmp_p
 
     keys = {"backend": "d3il", "l3_radius": 0.025}
     sources = pd.DataFrame({"method": "slfm", "seed": 0, "state": [0, 1, 0, 1], "handle_a": 0, "handle_b": 1,
-                            "sigma_a": 0.5, "sigma_b": 0.5, "mean_gap": 1.0, "lift_gap": 1.4,
+                            "pi_entropy": 0.5, "sigma_a": 0.5, "sigma_b": 0.5, "mean_gap": 1.0, "lift_gap": 1.4,
                             "handle_shift_rms": [1.0, 3.0, 0.4, 0.4], "noise_shift_rms": 2.0,
                             "preset": ["cpu", "cpu", "cpu + model.sigma_iso=1.0", "cpu + model.sigma_iso=1.0"], **keys})
 
