@@ -60,7 +60,9 @@ class ModelConfig:
     # Floor on the learned component scales (normalised action units). Each handle's flow must
     # also carry its floor share of the other modes' actions; with the NLL alone the scales shrink
     # to a cluster's width and that share is squeezed into the Gaussian's tails (Avoiding success
-    # 0.26 at sigma_min = 1e-3 vs 0.74 at 0.5 after 600 epochs, seed 0; see README).
+    # 0.26 at sigma_min = 1e-3 vs 0.74 at 0.5 after 600 epochs, seed 0; see README). The learned
+    # scales sit on this floor, and it decides how causal a forced handle is: on d3il 0.1 keeps
+    # success (0.85) and makes the handle a larger cause than a noise redraw (README, issue 10).
     sigma_min: float = 0.5
     # sigma_iso > 0 fixes every component's isotropic scale at sigma_iso instead of learning it.
     sigma_iso: float = 0.0

@@ -49,7 +49,7 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
         route_figure(shown, out / "control_routes.png")
         first = shown.iloc[0]
         lines += [f"`control_routes.png`: for {LABELS.get(first.method, first.method)} seed {first.seed} "
-                  f"({first.search} search), one held-out rollout per target that reached it "
+                  f"(preset `{first.preset}`, {first.search} search), one held-out rollout per target that reached it "
                   f"({int(shown.path.notna().sum())} of {len(shown)} targets), the TCP path coloured by the "
                   "handle active on each step; circles mark the selector's decisions, grey panels the targets "
                   "no held-out stream reached.", ""]
