@@ -17,6 +17,7 @@ import pandas as pd
 import torch
 
 from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.config import ConfigError
 
 
 def state_rows(n_rows: int, n_states: int) -> np.ndarray:
@@ -26,12 +27,16 @@ def state_rows(n_rows: int, n_states: int) -> np.ndarray:
     return np.unique(np.linspace(0, n_rows - 1, n_states).round().astype(np.int64))
 
 
+def require_handles(ck: Checkpoint) -> None:
+    if not ck.policy.has_handles or ck.policy.n_handles < 2:
+        raise ConfigError(f"{ck.cfg.method} has no handles: its source is one component, nothing to compare")
+
+
 @torch.no_grad()
 def source_pairs(ck: Checkpoint, obs: np.ndarray, rows: np.ndarray) -> pd.DataFrame:
     """One row per (state, unordered handle pair): the source geometry the pair's handles have there."""
+    require_handles(ck)
     policy = ck.policy
-    if not policy.has_handles or policy.n_handles < 2:
-        raise ValueError(f"{ck.cfg.method} has no handles to compare (its source is one component)")
     x = torch.from_numpy(ck.obs_norm.encode(obs[rows])).float()
     src = policy.source(policy.encoder(x))
     mu, sigma, tau, pi = (t.double().numpy() for t in (src.mu, src.sigma, src.tau, src.log_pi.exp()))

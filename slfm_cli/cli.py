@@ -375,7 +375,7 @@ def sources(
 ) -> None:
     """Source separation: how far forcing another handle moves the source point, against a noise redraw."""
     try:
-        from protocols.sources import source_pairs, state_rows
+        from protocols.sources import require_handles, source_pairs, state_rows
         from slfm_cli import checkpoint as ck_mod
         from slfm_cli.config import ConfigError
         from slfm_cli.tables import write_table
@@ -384,8 +384,7 @@ def sources(
         if not 1 <= states <= 100_000:
             raise ConfigError(f"--states must lie in [1, 100000], got {states}")
         ck = ck_mod.load(checkpoint, expect_task=task)
-        if not ck.policy.has_handles:
-            raise ConfigError(f"{ck.cfg.method} has no handles: its source is one component, nothing to compare")
+        require_handles(ck)  # before the dataset is read
         dataset = get_task(ck.cfg.task).dataset(ck.cfg, data)
         table = source_pairs(ck, dataset.obs, state_rows(len(dataset), states))
         if ck.cfg.task == "avoiding":  # the backend the checkpoint was trained for labels its report rows

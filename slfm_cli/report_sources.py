@@ -6,24 +6,28 @@ from pathlib import Path
 
 import pandas as pd
 
+from .report import _mean_spread
 from .report_avoiding import BACKEND_LABELS, LABELS
-from .report_protocol import METHOD_ORDER, interval, prepare
+from .report_protocol import METHOD_ORDER, _base_preset, interval, prepare
 from .tables import save_figure
 
 COLUMNS = ("pi_entropy", "sigma", "mean_gap", "handle_shift_rms", "noise_shift_rms", "ratio", "lift_gap")
 
 
-def _cell(per_seed: pd.Series, digits: int = 3) -> str:
-    if len(per_seed) == 1:
-        return f"{per_seed.iloc[0]:.{digits}f}"
-    return f"{per_seed.mean():.{digits}f} ± {per_seed.std(ddof=1):.{digits}f}"
+def _keys(group: list[str], values) -> dict:
+    """A groupby key as {column: value} (pandas gives a scalar for one column, a tuple for more)."""
+    return dict(zip(group, values if isinstance(values, tuple) else (values,), strict=True))
+
+
+def _matching(df: pd.DataFrame, keys: dict) -> pd.Series:
+    return df[list(keys)].eq(pd.Series(keys)).all(axis=1)
 
 
 def _chunk_ratios(pairs: pd.DataFrame | None, method: str, keys: dict) -> str:
     """The protocol's first-chunk gap, handle change over own-noise redraw, per decision rule."""
     if pairs is None or "first_chunk_gap" not in pairs.columns:
         return "—"
-    sel = pairs[(pairs.method == method) & pairs[list(keys)].eq(pd.Series(keys)).all(axis=1)]
+    sel = pairs[(pairs.method == method) & _matching(pairs, keys)]
     cells = []
     for rule, g in sel.groupby("decision_rule", sort=True):
         handle = g[g.intervention == "change_handle"].first_chunk_gap.dropna()
@@ -57,15 +61,15 @@ def sources_section(sources: pd.DataFrame, pairs: pd.DataFrame | None, group: li
              "| Method | Setting | Seeds | States | H(pi) / ln K | Source scale sigma | Mean gap | Handle shift "
              "| Noise shift | Handle / noise | Lift shift | Chunk gap ratio (protocol) |", "|" + "---|" * 12]
     order = {m: i for i, m in enumerate(reversed(METHOD_ORDER))}
-    for keys, block in df.groupby(group, sort=True):
-        keys = dict(zip(group, keys if isinstance(keys, tuple) else (keys,), strict=True))
+    for values, block in df.groupby(group, sort=True):
+        keys = _keys(group, values)
         for method, g in sorted(block.groupby("method"), key=lambda x: (order.get(x[0], 99), x[0])):
             per_seed = g.groupby("seed")[list(COLUMNS)].mean()
             setting = " / ".join(f"{BACKEND_LABELS.get(v, v)}" if k == "backend" else f"{v:g}" if
                                  isinstance(v, float) else f"`{v}`" for k, v in keys.items())
             lines.append(f"| {LABELS.get(method, method)} | {setting} | {len(per_seed)} | "
                          f"{g.groupby('seed').state.nunique().min()} | "
-                         + " | ".join(_cell(per_seed[c]) for c in COLUMNS)
+                         + " | ".join(_mean_spread(per_seed[c]) for c in COLUMNS)
                          + f" | {_chunk_ratios(pairs, method, keys)} |")
     lines.append("")
     if out is not None and pairs is not None:
@@ -86,11 +90,11 @@ def _figure_points(sources: pd.DataFrame, pairs: pd.DataFrame, group: list[str])
     depth = pairs[pairs.decision_rule.str.startswith("depth") & (pairs.window == 5)]
     ratios = sources[sources.method == "slfm"].groupby([*group, "seed"]).ratio.mean().groupby(group).mean()
     rows = []
-    for keys, ratio in ratios.items():
-        keys = dict(zip(group, keys if isinstance(keys, tuple) else (keys,), strict=True))
-        mine = depth[(depth.method == "slfm") & depth[list(keys)].eq(pd.Series(keys)).all(axis=1)]
-        base = {**keys, "preset": str(keys.get("preset", "")).split(" + ")[0]}
-        fm = depth[(depth.method == "fm") & depth[list(base)].eq(pd.Series(base)).all(axis=1)]
+    for values, ratio in ratios.items():
+        keys = _keys(group, values)
+        mine = depth[(depth.method == "slfm") & _matching(depth, keys)]
+        base = {**keys, "preset": _base_preset(str(keys.get("preset", "")))}
+        fm = depth[(depth.method == "fm") & _matching(depth, base)]
         for rule, g in mine.groupby("decision_rule"):
             for arm, rows_of in (("handle", g[g.intervention == "change_handle"]),
                                  ("own noise", g[g.intervention == "same_handle_new_noise"]),
@@ -123,7 +127,7 @@ def separation_figure(points: pd.DataFrame, target: Path) -> None:
             if d.empty:
                 continue
             if arm == "FM noise":  # one FM per base preset: its rate as a level, not a curve
-                for i, (base, b) in enumerate(d.groupby(d.setting.str.split(" + ", regex=False).str[0], sort=True)):
+                for i, (base, b) in enumerate(d.groupby(d.setting.map(_base_preset), sort=True)):
                     ax.axhline(b["mean"].iloc[0], color=colour, lw=1, ls="--", label=arm if i == 0 else None)
                     ax.annotate(f"FM ({base})", (1, b["mean"].iloc[0]), xycoords=("axes fraction", "data"),
                                 fontsize=6, ha="right", va="bottom", color=colour)

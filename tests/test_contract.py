@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from tiny import AVOIDING as TINY_MODEL
 
 from protocols.rollout import HANDLE, NOISE, Rollouts, RolloutState, StepLog
 from slfm_cli import checkpoint, rng
@@ -16,9 +17,6 @@ from tasks.registry import TASKS, get_task
 TINY_DATA = {"crossing": {"data": {"n_samples": 64}},
              "avoiding": {"data": {"source": "scripted", "n_demos": 24}},
              "pusht": {"data": {"source": "scripted", "n_demos": 3}}}
-TINY_MODEL = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
-              "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
-              "data": {"source": "scripted", "n_demos": 24}}
 
 
 def tiny_cfg(name: str, seed: int = 0, method: str = "slfm") -> RunConfig:

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from tiny import AVOIDING as TINY
 
 from protocols.control import (
     ALL_ROUTES,
@@ -24,10 +25,6 @@ from slfm_cli.train import train
 from tasks.avoiding import AvoidingEnv
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
-
-TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
-        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
-        "data": {"source": "scripted", "n_demos": 24}}
 
 
 @pytest.fixture(scope="module")

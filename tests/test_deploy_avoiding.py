@@ -10,6 +10,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 from cli_errors import single_error
+from tiny import AVOIDING as TINY
 from typer.testing import CliRunner
 
 from protocols.deploy import deploy_avoiding
@@ -23,9 +24,6 @@ from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
 N_EPISODES = 8
-TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
-        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
-        "data": {"source": "scripted", "n_demos": 24}}
 EPISODE_COLUMNS = {"method", "seed", "episode", "success", "collision", "steps", "route", "handles", "n_calls"}
 TIMING_KEYS = {"total_s", "policy_s", "env_s", "other_s", "control_steps", "policy_calls"}
 runner = CliRunner()

@@ -8,6 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from cli_errors import single_error
+from tiny import AVOIDING as TINY
 from typer.testing import CliRunner
 
 import protocols.intervene as iv_mod
@@ -22,9 +23,6 @@ from tasks.avoiding import AvoidingEnv
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
-TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
-        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
-        "data": {"source": "scripted", "n_demos": 24}}
 COLUMNS = ["method", "seed", "state_id", "decision_step", "intervention", "handle_a", "handle_b", "route_a",
            "route_b", "success_a", "success_b", "future_sep_m"]
 runner = CliRunner()

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 import torch
 from cli_errors import single_error
+from tiny import AVOIDING as TINY
 from typer.testing import CliRunner
 
 from protocols.sources import source_pairs, state_rows
@@ -20,9 +21,6 @@ from slfm_cli.tables import read_table
 from slfm_cli.train import train
 from tasks.registry import get_task
 
-TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
-        "train": {"epochs": 2, "batch_size": 256, "checkpoint_every": 1},
-        "data": {"source": "scripted", "n_demos": 24}}
 runner = CliRunner()
 
 
