@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from protocols.deploy import deploy_avoiding
-from slfm_cli import checkpoint
+from slfm_cli.core import checkpoint
 from tasks.avoiding import AvoidingEnv, evaluation_backend, make_physics
 
 

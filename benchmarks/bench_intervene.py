@@ -16,7 +16,7 @@ from pathlib import Path
 
 from protocols.deploy import deploy_avoiding
 from protocols.intervene import InterveneConfig, intervene, parse_depths, parse_pairs
-from slfm_cli import checkpoint
+from slfm_cli.core import checkpoint
 from tasks.avoiding import evaluation_backend, make_physics
 
 

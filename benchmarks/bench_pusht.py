@@ -20,7 +20,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from protocols.deploy_pusht import deploy_pusht
-from slfm_cli import checkpoint
+from slfm_cli.core import checkpoint
 
 
 def _half(args: tuple[str, int, int, int]) -> float:

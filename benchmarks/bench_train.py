@@ -14,10 +14,10 @@ import time
 import numpy as np
 import torch
 
-from slfm_cli import config
-from slfm_cli.data import Normalizer
-from slfm_cli.policy import build_policy
-from slfm_cli.train import epoch_order, step_draws
+from slfm_cli.core import config
+from slfm_cli.core.data import Normalizer
+from slfm_cli.core.policy import build_policy
+from slfm_cli.core.train import epoch_order, step_draws
 from tasks.registry import get_task
 
 

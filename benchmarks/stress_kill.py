@@ -62,8 +62,8 @@ def run_killed(args: list[str], delay: float) -> tuple[bool, int | None, str]:
 def same_training(a: Path, b: Path) -> bool:
     import torch
 
-    from slfm_cli import checkpoint
-    from slfm_cli.tables import read_table
+    from slfm_cli.core import checkpoint
+    from slfm_cli.core.tables import read_table
 
     wa, wb = checkpoint.load(a).policy.state_dict(), checkpoint.load(b).policy.state_dict()
     if wa.keys() != wb.keys() or not all(torch.equal(wa[k], wb[k]) for k in wa):
@@ -80,7 +80,7 @@ def same_training(a: Path, b: Path) -> bool:
 
 
 def same_interventions(a: Path, b: Path) -> bool:
-    from slfm_cli.tables import read_table
+    from slfm_cli.core.tables import read_table
 
     fa, fb = sorted(a.glob("avoiding_interventions-*.parquet")), sorted(b.glob("avoiding_interventions-*.parquet"))
     if len(fa) != 1 or [p.name for p in fa] != [p.name for p in fb]:

@@ -25,9 +25,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from slfm_cli import rng
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.config import ConfigError
+from slfm_cli.core import rng
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.config import ConfigError
 from tasks.avoiding import AvoidingEnv, route_string
 
 from .rollout import CallLog, OpenLoopSchedule, Rollouts, StepLog, per_row

@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from slfm_cli import rng
-from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.core import rng
+from slfm_cli.core.checkpoint import Checkpoint
 from tasks import crossing
 
 

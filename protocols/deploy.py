@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.core.checkpoint import Checkpoint
 from tasks.avoiding import AvoidingEnv, route_string
 
 from .rollout import CallLog, Rollouts, StepLog

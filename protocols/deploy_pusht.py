@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from slfm_cli.checkpoint import Checkpoint
+from slfm_cli.core.checkpoint import Checkpoint
 from tasks.pusht import MAX_STEPS, TEST_SEED, PushTEnv, block_pose, main_side, side_name
 
 from .rollout import CallLog, Rollouts, StepLog

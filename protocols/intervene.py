@@ -48,9 +48,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.config import ConfigError
-from slfm_cli.tables import read_table, write_table
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.config import ConfigError
+from slfm_cli.core.tables import read_table, write_table
 from tasks.avoiding import AvoidingEnv, route_string
 
 from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog, per_row

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.config import ConfigError
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.config import ConfigError
 from tasks.pusht import (
     MAX_STEPS,
     NO_CONTACT,

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from slfm_cli.data import DataError
+from slfm_cli.core.data import DataError
 from tasks.avoiding import AvoidingEnv
 
 SETPOINT_COLUMNS = ("episode", "step", "des_x", "des_y")

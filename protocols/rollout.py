@@ -20,9 +20,9 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from slfm_cli import rng
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.policy import sample_rows
+from slfm_cli.core import rng
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.policy import sample_rows
 
 NOISE = "policy/source_noise"
 HANDLE = "policy/handle"

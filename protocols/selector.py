@@ -20,9 +20,9 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from slfm_cli import rng
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.config import ConfigError
+from slfm_cli.core import rng
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.config import ConfigError
 from tasks.avoiding import AvoidingEnv, route_string
 
 from .control import ALL_ROUTES

@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import pandas as pd
 
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.config import ConfigError
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.config import ConfigError
 
 from .control import NO_PATH, ControlConfig, control
 from .rollout import RolloutState

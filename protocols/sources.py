@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from slfm_cli.checkpoint import Checkpoint
-from slfm_cli.config import ConfigError
+from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.config import ConfigError
 
 
 def state_rows(n_rows: int, n_states: int) -> np.ndarray:

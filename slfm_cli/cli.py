@@ -55,15 +55,15 @@ OutOpt = {"parser": _path_text}
 
 
 def _known_errors() -> tuple[type[Exception], ...]:
-    from slfm_cli.checkpoint import CheckpointError
-    from slfm_cli.config import ConfigError
-    from slfm_cli.data import DataError
-    from slfm_cli.tables import TableError
-    from slfm_cli.train import TrainingError
+    from slfm_cli.core.checkpoint import CheckpointError
+    from slfm_cli.core.config import ConfigError
+    from slfm_cli.core.data import DataError
+    from slfm_cli.core.tables import TableError
+    from slfm_cli.core.train import TrainingError
 
     errors = [ConfigError, CheckpointError, DataError, TableError, TrainingError]
     try:
-        from slfm_cli.safe_pickle import UnsafePickleError
+        from slfm_cli.core.safe_pickle import UnsafePickleError
 
         errors.append(UnsafePickleError)
     except ImportError:
@@ -75,7 +75,7 @@ def _parse_sets(items: list[str]) -> dict:
     """`section.key=value` pairs, values read as TOML literals (bare words as strings)."""
     import tomllib
 
-    from slfm_cli.config import ConfigError
+    from slfm_cli.core.config import ConfigError
 
     out: dict = {}
     for item in items:
@@ -132,8 +132,8 @@ def train(
 ) -> None:
     """Train a policy on a task and write its checkpoint to --out."""
     try:
-        from slfm_cli import config as config_mod
-        from slfm_cli.train import train as run_train
+        from slfm_cli.core import config as config_mod
+        from slfm_cli.core.train import train as run_train
         from tasks.registry import get_task
 
         toml = config_mod.load_toml(config) if config else None
@@ -187,9 +187,9 @@ def deploy(
 ) -> None:
     """Free deployment of a trained policy; writes per-sample / per-episode Parquet tables."""
     try:
-        from slfm_cli import checkpoint as ck_mod
-        from slfm_cli.config import ConfigError, check_seed
-        from slfm_cli.tables import write_table
+        from slfm_cli.core import checkpoint as ck_mod
+        from slfm_cli.core.config import ConfigError, check_seed
+        from slfm_cli.core.tables import write_table
 
         if not 1 <= samples <= MAX_SAMPLES:
             raise ConfigError(f"--samples must lie in [1, {MAX_SAMPLES}], got {samples}")
@@ -304,7 +304,7 @@ def intervene(
     if task is not None and task not in ("avoiding", "pusht"):
         _fail(f"--task must be avoiding or pusht for intervene, got '{task}'")
     try:
-        from slfm_cli import checkpoint as ck_mod
+        from slfm_cli.core import checkpoint as ck_mod
 
         ck = ck_mod.load(checkpoint, expect_task=task)
         if ck.cfg.task not in ("avoiding", "pusht"):
@@ -325,7 +325,7 @@ def intervene(
     states = 64 if states is None else states
     chunk = 40 if chunk is None else chunk
     try:
-        from slfm_cli.config import ConfigError, check_seed
+        from slfm_cli.core.config import ConfigError, check_seed
         from tasks.avoiding import MAX_STEPS
 
         if not 1 <= window <= MAX_STEPS:
@@ -376,9 +376,9 @@ def sources(
     """Source separation: how far forcing another handle moves the source point, against a noise redraw."""
     try:
         from protocols.sources import require_handles, source_pairs, state_rows
-        from slfm_cli import checkpoint as ck_mod
-        from slfm_cli.config import ConfigError
-        from slfm_cli.tables import write_table
+        from slfm_cli.core import checkpoint as ck_mod
+        from slfm_cli.core.config import ConfigError
+        from slfm_cli.core.tables import write_table
         from tasks.registry import get_task
 
         if not 1 <= states <= 100_000:
@@ -405,7 +405,7 @@ def _intervene_pusht(ck, out, pairs, window, states, near, candidates, chunk, se
     try:
         from protocols.intervene import parse_pairs
         from protocols.intervene_pusht import PushTInterveneConfig, check_config, intervene_pusht
-        from slfm_cli.config import ConfigError, check_seed
+        from slfm_cli.core.config import ConfigError, check_seed
 
         if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
             raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
@@ -443,8 +443,8 @@ def replay(
 ) -> None:
     """Run commanded-position sequences open-loop from reset on an Avoiding backend (one batch)."""
     try:
-        from slfm_cli.config import BACKENDS, L3_RADII, ConfigError
-        from slfm_cli.tables import write_table
+        from slfm_cli.core.config import BACKENDS, L3_RADII, ConfigError
+        from slfm_cli.core.tables import write_table
 
         if task != "avoiding":
             raise ConfigError(f"replay supports --task avoiding only, not '{task}'")
@@ -457,7 +457,8 @@ def replay(
         from protocols.replay import read_setpoints, setpoints_from_table
         from protocols.replay import replay as run_replay
         from tasks.avoiding import make_physics
-        from tasks.avoiding_data import avoiding_data_dir, d3il_models_dir, load_avoiding_demos
+        from tasks.avoiding_data import load_avoiding_demos
+        from tasks.data_root import avoiding_data_dir, d3il_models_dir
 
         if backend == "auto":
             backend = "d3il" if d3il_models_dir(data).is_dir() else "pointmass"
@@ -514,9 +515,9 @@ def control(
     try:
         from protocols.control import SEARCHES, ControlConfig, free_baseline, parse_range, parse_targets
         from protocols.control import control as run_control
-        from slfm_cli import checkpoint as ck_mod
-        from slfm_cli.config import ConfigError, check_seed
-        from slfm_cli.tables import write_table
+        from slfm_cli.core import checkpoint as ck_mod
+        from slfm_cli.core.config import ConfigError, check_seed
+        from slfm_cli.core.tables import write_table
 
         if not 1 <= every <= 250 or not 1 <= slots <= 50:
             raise ConfigError("--every must lie in [1, 250] and --slots in [1, 50]")
@@ -602,7 +603,7 @@ def sweep(
 ) -> None:
     """Train + deploy (+ intervene) every method x seed; reruns resume (finished steps are skipped)."""
     try:
-        from slfm_cli.config import METHODS, ConfigError, check_seed
+        from slfm_cli.core.config import METHODS, ConfigError, check_seed
         from slfm_cli.sweep import SweepJob
         from slfm_cli.sweep import sweep as run_sweep
 

@@ -15,7 +15,7 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import ConfigError
+from .core.config import ConfigError
 
 _SLFM = [sys.executable, "-c", "from slfm_cli.cli import main; main()"]
 

@@ -32,8 +32,9 @@ from pathlib import Path
 
 import numpy as np
 
-# Task geometry, from D3IL's base constants (float64 expressions as D3IL computes them).
-MID, OFF, Y0, DY = 0.5, 0.075, -0.1, 0.18
+from tasks.avoiding_scene import DY, MID, OFF, Y0
+
+# Levels, finish line and gaps, from the scene's constants as D3IL computes them.
 L1_Y, L2_Y, L3_Y = Y0, Y0 + DY, Y0 + 2 * DY
 SUCCESS_Y = Y0 + 2.5 * DY
 X_L1 = MID
@@ -45,18 +46,6 @@ N_ROUTES = 24
 D3IL_EVAL_MAX_STEPS = 149  # D3IL's evaluation loop fails episodes longer than this (spec 6.4)
 UNREACHED = -1  # level not reached
 UNLABELLED = -2  # level reached exactly on a split: latched without a digit
-
-
-def obstacle_table(l3_radius: float) -> list[tuple[str, float, float, float, float]]:
-    """(name, x, y, radius, half-height) of the six obstacles; l3_radius for the third row."""
-    return [
-        ("l1_obs", MID, Y0, 0.03, 0.07),
-        ("l2_top_obs", MID - OFF, Y0 + DY, 0.025, 0.1),
-        ("l2_bottom_obs", MID + OFF, Y0 + DY, 0.025, 0.1),
-        ("l3_top_obs", MID - 2 * OFF, Y0 + 2 * DY, float(l3_radius), 0.1),
-        ("l3_mid_obs", MID, Y0 + 2 * DY, float(l3_radius), 0.1),
-        ("l3_bottom_obs", MID + 2 * OFF, Y0 + 2 * DY, float(l3_radius), 0.1),
-    ]
 
 
 def _level_digits(level: int, x: np.ndarray) -> np.ndarray:
@@ -114,17 +103,6 @@ def route_entropy(routes: Sequence[str], success: Sequence[bool]) -> float:
     return float(-(p * np.log(p)).sum() / math.log(N_ROUTES))
 
 
-@dataclass(frozen=True)
-class BackendStep:
-    """What a backend's step reports for n episodes."""
-
-    states: np.ndarray  # (n, state_size) the new state rows
-    check_xy: np.ndarray  # (n, 2) TCP that success is judged on at this step
-    contact: np.ndarray  # (n,) rod-obstacle contact that collision is judged on at this step
-    after_xy: np.ndarray  # (n, 2) TCP after the step (route labels)
-    obs_xy: np.ndarray  # (n, 2) the TCP the policy observes after this step
-
-
 def evaluation_backend(trained: str, trained_l3_radius: float, backend: str | None = None,
                        l3_radius: float | None = None, allow_backend_change: bool = False) -> tuple[str, float]:
     """(backend, l3 radius) an evaluation runs on: the checkpoint's unless asked otherwise.
@@ -132,7 +110,7 @@ def evaluation_backend(trained: str, trained_l3_radius: float, backend: str | No
     A checkpoint from before backends existed says "auto"; all of those were point-mass runs.
     Deploying on another backend than the training one is refused without allow_backend_change.
     """
-    from slfm_cli.config import BACKENDS, L3_RADII, ConfigError
+    from slfm_cli.core.config import BACKENDS, L3_RADII, ConfigError
 
     trained = "pointmass" if trained == "auto" else trained
     chosen = backend or trained
@@ -151,7 +129,7 @@ def make_physics(backend: str, l3_radius: float = 0.025, data_root: Path | None 
     """The named backend; `d3il` reads D3IL's model files from the data root."""
     if backend == "d3il":
         from tasks.avoiding_d3il import D3ILPhysics
-        from tasks.avoiding_data import d3il_models_dir
+        from tasks.data_root import d3il_models_dir
 
         return D3ILPhysics(d3il_models_dir(data_root), l3_radius=l3_radius, nthread=nthread)
     if backend == "pointmass":
@@ -307,7 +285,7 @@ class AvoidingEnv:
         if not np.isfinite(commanded).all():
             # refused before the simulator sees it (MuJoCo would write MUJOCO_LOG.TXT into the
             # working folder); a DataError (a ValueError) so the CLI reports it as one line
-            from slfm_cli.data import DataError
+            from slfm_cli.core.data import DataError
 
             raise DataError("non-finite setpoints (nan or inf) reached the environment: the policy's actions "
                             "are not finite")

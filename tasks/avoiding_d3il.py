@@ -33,8 +33,8 @@ import mujoco
 import numpy as np
 from mujoco import batch as mj_batch
 
-from slfm_cli.data import DataError
-from tasks.avoiding import BackendStep, obstacle_table
+from slfm_cli.core.data import DataError
+from tasks.avoiding_scene import BackendStep, obstacle_table
 from tasks.d3il_ik import joint_targets
 
 # Model files below the data root's d3il/models/ and the SHA-256 of D3IL's released bytes

@@ -9,7 +9,6 @@ pairs: `positions` and `commanded` hold the actual and commanded positions at ev
 
 from __future__ import annotations
 
-import os
 import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -17,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from slfm_cli.data import DataError
-from slfm_cli.safe_pickle import load_numpy_pickle
+from slfm_cli.core.data import DataError
+from slfm_cli.core.safe_pickle import load_numpy_pickle
 from tasks.avoiding import L1_Y, L2_Y, L3_Y, MAX_STEPS, N_ROUTES, SUCCESS_Y, AvoidingEnv
 from tasks.avoiding_pointmass import START, PointMassPhysics
 
@@ -39,24 +38,6 @@ class Demo:
 
     def __len__(self) -> int:
         return self.obs.shape[0]
-
-
-def resolve_data_root(data_root=None) -> Path:
-    """data_root, else $SLFM_DATA, else <repo>/../shared/data."""
-    if data_root is None:
-        repo = Path(__file__).resolve().parents[1]
-        data_root = os.environ.get("SLFM_DATA") or repo.parent / "shared" / "data"
-    return Path(data_root)
-
-
-def avoiding_data_dir(data_root=None) -> Path:
-    """The folder of D3IL Avoiding pickles under the data root."""
-    return resolve_data_root(data_root) / "d3il" / "avoiding" / "data"
-
-
-def d3il_models_dir(data_root=None) -> Path:
-    """D3IL's MuJoCo model files (its environments/d3il/models/) under the data root."""
-    return resolve_data_root(data_root) / "d3il" / "models"
 
 
 def _demo_from_rows(name: str, commanded: np.ndarray, positions: np.ndarray) -> Demo:

@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from tasks.avoiding import BackendStep, obstacle_table
+from tasks.avoiding_scene import BackendStep, obstacle_table
 
 ROD_RADIUS = 0.01
 START = np.array([0.52493, -0.27974])  # D3IL's reset TCP, rounded

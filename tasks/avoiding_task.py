@@ -6,8 +6,8 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from slfm_cli.config import ConfigError, RunConfig
-from slfm_cli.data import Dataset, Episode, episodes_to_dataset
+from slfm_cli.core.config import ConfigError, RunConfig
+from slfm_cli.core.data import Dataset, Episode, episodes_to_dataset
 
 
 class AvoidingTask:
@@ -22,7 +22,7 @@ class AvoidingTask:
 
     def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
         """The config with env.backend resolved ("auto" -> d3il when D3IL's model files are found)."""
-        from tasks.avoiding_data import d3il_models_dir
+        from tasks.data_root import d3il_models_dir
 
         backend = cfg.env.backend
         if backend == "auto":
@@ -40,7 +40,8 @@ class AvoidingTask:
         return dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, backend=backend), data=data)
 
     def demos(self, cfg: RunConfig, data_root: Path | None):
-        from tasks.avoiding_data import avoiding_data_dir, load_avoiding_demos, scripted_demos
+        from tasks.avoiding_data import load_avoiding_demos, scripted_demos
+        from tasks.data_root import avoiding_data_dir
 
         if cfg.data.source == "scripted":
             return scripted_demos(cfg.data.n_demos, cfg.seed)

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Protocol
 
-from slfm_cli.config import RunConfig
-from slfm_cli.data import Dataset
+from slfm_cli.core.config import RunConfig
+from slfm_cli.core.data import Dataset
 
 
 class Task(Protocol):

@@ -21,9 +21,9 @@ from typing import Any
 
 import numpy as np
 
-from slfm_cli import rng
-from slfm_cli.config import ConfigError, RunConfig
-from slfm_cli.data import Dataset
+from slfm_cli.core import rng
+from slfm_cli.core.config import ConfigError, RunConfig
+from slfm_cli.core.data import Dataset
 
 SOURCES = np.array([[-1.0, -1.0], [-1.0, 1.0]])
 TARGETS = np.array([[1.0, 1.0], [1.0, -1.0]])

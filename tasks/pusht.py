@@ -339,7 +339,7 @@ class PushTEnv:
         moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
         rows = np.flatnonzero(moving)
         if not np.isfinite(targets[rows]).all():
-            from slfm_cli.data import DataError
+            from slfm_cli.core.data import DataError
 
             raise DataError("non-finite targets (nan or inf) reached the environment: the policy's actions "
                             "are not finite")

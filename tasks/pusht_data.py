@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from slfm_cli.data import DataError
-from tasks.avoiding_data import resolve_data_root
+from slfm_cli.core.data import DataError
+from tasks.data_root import resolve_data_root
 
 STORE = Path("pusht") / "pusht_cchi_v7_replay.zarr"
 ARRAYS = {"data/state": (5,), "data/action": (2,), "data/keypoint": (9, 2)}

@@ -6,8 +6,8 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from slfm_cli.config import ConfigError, RunConfig
-from slfm_cli.data import Dataset, Episode, episodes_to_dataset
+from slfm_cli.core.config import ConfigError, RunConfig
+from slfm_cli.core.data import Dataset, Episode, episodes_to_dataset
 
 BACKEND = "gym-pusht"
 

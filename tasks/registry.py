@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-from slfm_cli.config import ConfigError
+from slfm_cli.core.config import ConfigError
 
 TASKS = {"crossing": ("tasks.crossing", "CrossingTask"), "avoiding": ("tasks.avoiding_task", "AvoidingTask"),
          "pusht": ("tasks.pusht_task", "PushTTask")}

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from protocols.crossing_eval import crossing_metrics, sample_crossing
-from slfm_cli import checkpoint
-from slfm_cli.config import build
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import build
+from slfm_cli.core.train import train
 from tasks.registry import get_task
 
 

@@ -6,13 +6,13 @@ import pytest
 from tasks.avoiding import N_ROUTES, SUCCESS_Y, label_route, route_entropy
 from tasks.avoiding_data import (
     DataError,
-    avoiding_data_dir,
     demo_statistics,
     load_avoiding_demos,
     resimulate_demos,
     route_digits,
     scripted_demos,
 )
+from tasks.data_root import avoiding_data_dir
 
 REAL_DIR = avoiding_data_dir()
 

@@ -22,8 +22,8 @@ from tasks.avoiding import (
     make_physics,
     route_entropy,
 )
-from tasks.avoiding_data import d3il_models_dir
 from tasks.avoiding_pointmass import CONTROL_SUBSTEPS, START, PointMassPhysics
+from tasks.data_root import d3il_models_dir
 
 HAVE_MODELS = d3il_models_dir().is_dir()
 BACKENDS = ["pointmass", pytest.param("d3il", marks=pytest.mark.skipif(

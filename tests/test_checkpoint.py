@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import torch
 
-from slfm_cli import checkpoint, config, rng
-from slfm_cli.checkpoint import CheckpointError
-from slfm_cli.data import Normalizer
-from slfm_cli.policy import build_policy
+from slfm_cli.core import checkpoint, config, rng
+from slfm_cli.core.checkpoint import CheckpointError
+from slfm_cli.core.data import Normalizer
+from slfm_cli.core.policy import build_policy
 from tasks.crossing import CrossingTask
 
 TASK = CrossingTask()

@@ -84,7 +84,7 @@ def test_deployed_tables(runs):
 
 
 def test_parquet_metadata(runs):
-    from slfm_cli.checkpoint import load
+    from slfm_cli.core.checkpoint import load
 
     _, results, dirs = runs
     for method in METHODS:
@@ -177,7 +177,7 @@ def test_report_errors(tmp_path):
 
 
 def test_failed_table_write_leaves_previous_file(tmp_path, monkeypatch):
-    from slfm_cli import tables
+    from slfm_cli.core import tables
 
     target = tmp_path / "t.parquet"
     tables.write_table(pd.DataFrame({"x": [1, 2]}), target, "demo")

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-from slfm_cli import config
-from slfm_cli.config import PRESETS, ConfigError, RunConfig
+from slfm_cli.core import config
+from slfm_cli.core.config import PRESETS, ConfigError, RunConfig
 from tasks.crossing import CrossingTask
 
 DEFAULTS = CrossingTask().defaults()

@@ -7,9 +7,9 @@ import pytest
 from tiny import AVOIDING as TINY_MODEL
 
 from protocols.rollout import HANDLE, NOISE, Rollouts, RolloutState, StepLog
-from slfm_cli import checkpoint, rng
-from slfm_cli.config import METHODS, RunConfig, build
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint, rng
+from slfm_cli.core.config import METHODS, RunConfig, build
+from slfm_cli.core.train import train
 from tasks.avoiding import AvoidingEnv, route_string
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import TASKS, get_task

@@ -19,9 +19,9 @@ from protocols.control import (
     schedule_paths,
 )
 from protocols.rollout import CallLog, OpenLoopSchedule, Rollouts
-from slfm_cli import checkpoint
-from slfm_cli.config import ConfigError, build
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import ConfigError, build
+from slfm_cli.core.train import train
 from tasks.avoiding import AvoidingEnv
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
@@ -147,7 +147,7 @@ def test_control_input_errors(cks, physics):
 
 
 def test_control_report_counts_targets_reached_on_held_out_streams():
-    from slfm_cli.report_control import control_section
+    from slfm_cli.report.control import control_section
 
     rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": list(ALL_ROUTES),
                          "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": 1.0,
@@ -161,7 +161,7 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
 
 
 def test_control_report_draws_one_path_per_reached_route(tmp_path):
-    from slfm_cli.report_control import control_section
+    from slfm_cli.report.control import control_section
 
     path = np.stack([np.full(11, 0.5), np.linspace(-0.28, 0.4, 11)], axis=1).reshape(-1).tolist()
     rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": ["012", "101"],
@@ -211,7 +211,7 @@ def test_cli_control_writes_one_row_per_target_and_fm_gets_the_free_row(runs, tm
 
 
 def test_control_figure_shows_one_whole_run_even_when_another_setting_comes_first(tmp_path):
-    from slfm_cli.report_control import control_section
+    from slfm_cli.report.control import control_section
 
     path = np.stack([np.full(3, 0.5), np.linspace(-0.28, 0.4, 3)], axis=1).reshape(-1).tolist()
     common = {"search": "exhaustive", "test_success": 0.5, "fit_success": 1.0, "free_success": 0.1, "slots": 4,

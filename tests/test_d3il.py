@@ -18,8 +18,9 @@ from protocols.replay import replay
 from slfm_cli.cli import app
 from tasks.avoiding import make_physics
 from tasks.avoiding_d3il import INIT_QPOS, MODEL_FILES, ModelFilesError, read_model_files
-from tasks.avoiding_data import avoiding_data_dir, d3il_models_dir, load_avoiding_demos, resolve_data_root
+from tasks.avoiding_data import load_avoiding_demos
 from tasks.d3il_ik import tool_pose
+from tasks.data_root import avoiding_data_dir, d3il_models_dir, resolve_data_root
 
 MODELS = d3il_models_dir()
 REFERENCE = resolve_data_root() / "d3il" / "reference" / "real_env_replay.npz"

@@ -14,11 +14,11 @@ from tiny import AVOIDING as TINY
 from typer.testing import CliRunner
 
 from protocols.deploy import deploy_avoiding
-from slfm_cli import checkpoint
 from slfm_cli.cli import app
-from slfm_cli.config import build
-from slfm_cli.provenance import PACKAGES
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import build
+from slfm_cli.core.provenance import PACKAGES
+from slfm_cli.core.train import train
 from tasks.avoiding import SUCCESS_Y, label_route
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
@@ -113,7 +113,7 @@ def test_deploy_refuses_another_backend_unless_asked(runs, tmp_path):
                     "--backend", "d3il", "--no-progress")
     single_error(result, "trained on the pointmass backend", "--allow-backend-change")
     assert not (tmp_path / "o").exists()
-    from tasks.avoiding_data import d3il_models_dir
+    from tasks.data_root import d3il_models_dir
 
     if not d3il_models_dir().is_dir():
         pytest.skip("D3IL model files not found: the flagged cross-backend deployment needs them")

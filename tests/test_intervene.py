@@ -15,10 +15,10 @@ import protocols.intervene as iv_mod
 import protocols.rollout as rollout_mod
 from protocols.intervene import InterveneConfig, intervene, parse_pairs, replay_prefix
 from protocols.rollout import Intervention, Rollouts, RolloutState, StepLog
-from slfm_cli import checkpoint
 from slfm_cli.cli import app
-from slfm_cli.config import ConfigError, build
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import ConfigError, build
+from slfm_cli.core.train import train
 from tasks.avoiding import AvoidingEnv
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
@@ -361,7 +361,7 @@ def test_depth_rule_finds_prefixes_past_each_depth(cks, physics, tmp_path):
     # the chunk gap is 0 exactly when the two branches' first chunks coincide
     assert (control.first_chunk_gap == 0).all()
     assert (table[table.intervention == "change_handle"].first_chunk_gap > 0).all()
-    from slfm_cli.report_protocol import intervention_section
+    from slfm_cli.report.protocol import intervention_section
 
     text = intervention_section(table.assign(backend="pointmass", l3_radius=0.025, preset="custom",
                                              execute_steps=4), tmp_path)

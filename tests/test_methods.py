@@ -13,10 +13,10 @@ import torch
 from protocols.crossing_eval import crossing_metrics, sample_crossing
 from protocols.deploy import deploy_avoiding
 from protocols.intervene import InterveneConfig, intervene, parse_pairs
-from slfm_cli import checkpoint, clustering
-from slfm_cli.config import METHODS, build
-from slfm_cli.policy import POLICIES, FlowPolicy, TrainDraws, build_policy
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint, clustering
+from slfm_cli.core.config import METHODS, build
+from slfm_cli.core.policy import POLICIES, FlowPolicy, TrainDraws, build_policy
+from slfm_cli.core.train import train
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
@@ -108,7 +108,7 @@ def test_mm_fm_fits_a_global_mixture_and_pairs_each_action_with_its_own_componen
     d = torch.cdist(centres.double(), p.global_means.double())
     assert (d.min(1).values < 0.2).all()
     src = p.source(torch.zeros(300, 8))
-    from slfm_cli.policy import mixture_log_prob
+    from slfm_cli.core.policy import mixture_log_prob
 
     r = p.coupling(x.float(), mixture_log_prob(x.float(), src))
     assert torch.equal(r.sum(-1), torch.ones(300))  # hard one-hot

@@ -1,7 +1,7 @@
 import torch
 import torch.nn.functional as F
 
-from slfm_cli.nets import ResidualMLP, add_mish, mish
+from slfm_cli.core.nets import ResidualMLP, add_mish, mish
 
 
 def test_sampling_mish_is_mish_without_subnormals():

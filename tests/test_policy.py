@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from slfm_cli import config, rng
-from slfm_cli.policy import (
+from slfm_cli.core import config, rng
+from slfm_cli.core.policy import (
     FlowPolicy,
     FMPolicy,
     SLFMPolicy,

@@ -3,7 +3,7 @@ import subprocess
 
 import pytest
 
-from slfm_cli.provenance import git_commit
+from slfm_cli.core.provenance import git_commit
 
 pytestmark = pytest.mark.skipif(shutil.which("git") is None, reason="git is not installed")
 
@@ -34,7 +34,7 @@ def test_outside_a_checkout(tmp_path):
 def test_stamp_names_the_machine_kernels_dispatch_on():
     import torch
 
-    from slfm_cli.provenance import stamp
+    from slfm_cli.core.provenance import stamp
 
     got = stamp()["machine"]
     assert got["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability() and got["cpu"]

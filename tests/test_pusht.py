@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
-from slfm_cli.data import DataError
+from slfm_cli.core.data import DataError
 from tasks.pusht import (
     AGENT_RADIUS,
     NO_CONTACT,
@@ -214,7 +214,7 @@ def tiny_runs(tmp_path_factory):
 
 def test_deploy_batched_equals_one_episode_at_a_time(tiny_runs):
     from protocols.deploy_pusht import deploy_pusht
-    from slfm_cli import checkpoint as ck_mod
+    from slfm_cli.core import checkpoint as ck_mod
 
     ck = ck_mod.load(tiny_runs / "slfm")
     a, steps_a, _ = deploy_pusht(ck, 0, 3, max_steps=40)
@@ -226,7 +226,7 @@ def test_deploy_batched_equals_one_episode_at_a_time(tiny_runs):
 
 
 def test_deploy_intervene_report_commands(tiny_runs, tmp_path):
-    from slfm_cli.tables import read_table
+    from slfm_cli.core.tables import read_table
 
     out = tmp_path / "results"
     for method in ("slfm", "fm"):
@@ -269,7 +269,7 @@ def test_deploy_intervene_report_commands(tiny_runs, tmp_path):
 def test_decision_comes_after_a_prefix_when_the_agent_starts_far(tiny_runs):
     from protocols.intervene import parse_pairs
     from protocols.intervene_pusht import PushTInterveneConfig, find_matched_states
-    from slfm_cli import checkpoint as ck_mod
+    from slfm_cli.core import checkpoint as ck_mod
 
     ck = ck_mod.load(tiny_runs / "slfm")
     cfg = PushTInterveneConfig(pairs=parse_pairs("all", 4), n_states=6, near=40.0, candidates=12)

@@ -18,10 +18,10 @@ from cli_errors import single_error
 from safetensors.torch import save_file
 from typer.testing import CliRunner
 
-from slfm_cli import checkpoint, config, rng
 from slfm_cli.cli import MAX_EPISODES, app
-from slfm_cli.data import Normalizer
-from slfm_cli.policy import build_policy
+from slfm_cli.core import checkpoint, config, rng
+from slfm_cli.core.data import Normalizer
+from slfm_cli.core.policy import build_policy
 from tasks.avoiding_task import AvoidingTask
 from tasks.crossing import CrossingTask
 
@@ -72,7 +72,7 @@ def captured(monkeypatch):
         seen.update(cfg=cfg, dataset=dataset, out=out)
         return SimpleNamespace(epochs=cfg.train.epochs, seconds=0.0)
 
-    monkeypatch.setattr("slfm_cli.train.train", fake_train)
+    monkeypatch.setattr("slfm_cli.core.train.train", fake_train)
     return seen
 
 
@@ -101,7 +101,7 @@ def test_stale_steps_table_is_removed_only_after_the_new_episodes_table(avoiding
     def broken(*args, **kw):
         raise OSError("disk full")
 
-    monkeypatch.setattr("slfm_cli.tables.write_table", broken)
+    monkeypatch.setattr("slfm_cli.core.tables.write_table", broken)
     result = invoke("deploy", "--checkpoint", avoiding_ck, "--out", out, "--episodes", 2, "--no-trajectories",
                     "--no-progress")
     assert result.exit_code != 0
@@ -257,7 +257,7 @@ def _setpoints(tmp_path) -> Path:
 
 # command name -> (argument list with OUT in the output option's place, the option, the work it must not reach)
 COMMANDS = {
-    "train": (lambda cks, tmp, out: ["train", "--out", out, *TINY_CROSSING], "--out", "slfm_cli.train.train"),
+    "train": (lambda cks, tmp, out: ["train", "--out", out, *TINY_CROSSING], "--out", "slfm_cli.core.train.train"),
     "deploy crossing": (lambda cks, tmp, out: ["deploy", "--checkpoint", cks["crossing"], "--out", out],
                         "--out", "protocols.crossing_eval.sample_crossing"),
     "deploy avoiding": (lambda cks, tmp, out: ["deploy", "--checkpoint", cks["avoiding"], "--out", out,

@@ -15,9 +15,9 @@ import pytest
 from cli_errors import single_error
 from typer.testing import CliRunner
 
-from slfm_cli import safe_pickle
 from slfm_cli.cli import app
-from slfm_cli.safe_pickle import UnsafePickleError, load_numpy_pickle
+from slfm_cli.core import safe_pickle
+from slfm_cli.core.safe_pickle import UnsafePickleError, load_numpy_pickle
 from tasks.avoiding_data import DataError, load_avoiding_demos
 
 PROTO4 = b"\x80\x04"

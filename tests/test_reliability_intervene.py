@@ -22,12 +22,12 @@ from typer.testing import CliRunner
 
 import protocols.intervene as iv_mod
 from protocols.intervene import InterveneConfig, intervene, parse_pairs
-from slfm_cli import checkpoint
 from slfm_cli.cli import app
-from slfm_cli.config import ConfigError, build
-from slfm_cli.data import Normalizer
-from slfm_cli.policy import build_policy
-from slfm_cli.tables import write_table
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import ConfigError, build
+from slfm_cli.core.data import Normalizer
+from slfm_cli.core.policy import build_policy
+from slfm_cli.core.tables import write_table
 from tasks.avoiding_task import AvoidingTask
 
 TASK = AvoidingTask()

@@ -10,8 +10,8 @@ from cli_errors import single_error
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
+from slfm_cli.core.tables import TableError, write_table
 from slfm_cli.report import collect
-from slfm_cli.tables import TableError, write_table
 
 
 def episodes(seed: int) -> pd.DataFrame:

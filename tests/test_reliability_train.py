@@ -13,10 +13,10 @@ import torch
 from cli_errors import single_error
 from typer.testing import CliRunner
 
-from slfm_cli import checkpoint, config
 from slfm_cli.cli import app
-from slfm_cli.tables import read_table, write_table
-from slfm_cli.train import LOG_FILE, TrainingError, train
+from slfm_cli.core import checkpoint, config
+from slfm_cli.core.tables import read_table, write_table
+from slfm_cli.core.train import LOG_FILE, TrainingError, train
 from tasks.crossing import CrossingTask
 
 TASK = CrossingTask()

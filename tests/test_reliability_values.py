@@ -16,12 +16,12 @@ from cli_errors import single_error
 from safetensors.torch import load_file, save_file
 from typer.testing import CliRunner
 
-from slfm_cli import checkpoint, config
-from slfm_cli.checkpoint import CheckpointError
 from slfm_cli.cli import app
-from slfm_cli.data import DataError, Normalizer
-from slfm_cli.policy import build_policy
-from slfm_cli.safe_pickle import UnsafePickleError
+from slfm_cli.core import checkpoint, config
+from slfm_cli.core.checkpoint import CheckpointError
+from slfm_cli.core.data import DataError, Normalizer
+from slfm_cli.core.policy import build_policy
+from slfm_cli.core.safe_pickle import UnsafePickleError
 from tasks.avoiding import AvoidingEnv
 from tasks.avoiding_data import load_avoiding_demos
 from tasks.avoiding_task import AvoidingTask

@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pandas as pd
 
+from slfm_cli.core.tables import write_table
 from slfm_cli.report import build_report
-from slfm_cli.report_avoiding import per_seed
-from slfm_cli.report_mi import mi_table, mutual_information
-from slfm_cli.report_protocol import intervention_section, two_level_bootstrap
-from slfm_cli.tables import write_table
+from slfm_cli.report.avoiding import per_seed
+from slfm_cli.report.common import two_level_bootstrap
+from slfm_cli.report.mi import mi_table, mutual_information
+from slfm_cli.report.protocol import intervention_section
 
 LABELLED = {"backend": "d3il", "l3_radius": 0.025, "preset": "cpu"}  # the columns `collect` adds
 

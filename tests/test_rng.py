@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from slfm_cli import rng
+from slfm_cli.core import rng
 
 MASK = (1 << 64) - 1
 

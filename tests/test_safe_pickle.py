@@ -4,7 +4,7 @@ import pickle
 import numpy as np
 import pytest
 
-from slfm_cli.safe_pickle import UnsafePickleError, load_numpy_pickle
+from slfm_cli.core.safe_pickle import UnsafePickleError, load_numpy_pickle
 
 
 class _RunsShellOnLoad:
@@ -73,7 +73,7 @@ def test_error_is_a_value_error_with_one_line_message(tmp_path):
 
 
 def test_real_d3il_files_load_exactly_as_an_unrestricted_unpickler_loads_them():
-    from tasks.avoiding_data import avoiding_data_dir
+    from tasks.data_root import avoiding_data_dir
 
     files = sorted(avoiding_data_dir().glob("env_*.pkl"))
     if not files:

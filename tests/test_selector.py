@@ -7,9 +7,9 @@ import pytest
 
 from protocols.control import rollout_schedules
 from protocols.selector import HandleSelectorEnv, SelectorBatch
-from slfm_cli import checkpoint
-from slfm_cli.config import ConfigError, build
-from slfm_cli.train import train
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import ConfigError, build
+from slfm_cli.core.train import train
 from tasks.avoiding_pointmass import PointMassPhysics
 from tasks.registry import get_task
 
@@ -100,7 +100,7 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
     from typer.testing import CliRunner
 
     from slfm_cli.cli import app
-    from slfm_cli.tables import read_table
+    from slfm_cli.core.tables import read_table
 
     runner = CliRunner()
     run = tmp_path / "run"

@@ -13,12 +13,12 @@ from tiny import AVOIDING as TINY
 from typer.testing import CliRunner
 
 from protocols.sources import source_pairs, state_rows
-from slfm_cli import checkpoint
 from slfm_cli.cli import app
-from slfm_cli.config import build
+from slfm_cli.core import checkpoint
+from slfm_cli.core.config import build
+from slfm_cli.core.tables import read_table
+from slfm_cli.core.train import train
 from slfm_cli.report import build_report
-from slfm_cli.tables import read_table
-from slfm_cli.train import train
 from tasks.registry import get_task
 
 runner = CliRunner()
@@ -136,7 +136,7 @@ def test_report_section_from_the_stored_rows(runs, tmp_path):
 
 def test_chunk_gap_ratio_beside_the_source_ratio():
     """The protocol's handle / own-noise chunk-gap ratio of the same method and setting, per decision rule."""
-    from slfm_cli.report_sources import sources_section
+    from slfm_cli.report.sources import sources_section
 
     keys = {"backend": "d3il", "l3_radius": 0.025, "preset": "cpu"}
     sources = pd.DataFrame({"method": "slfm", "seed": 0, "state": [0, 1], "handle_a": 0, "handle_b": 1,
@@ -158,8 +158,8 @@ def test_chunk_gap_ratio_beside_the_source_ratio():
 
 
 def test_separation_figure_points_pair_each_setting_with_its_protocol_rows(tmp_path):
-    from slfm_cli.report_protocol import prepare
-    from slfm_cli.report_sources import _figure_points, sources_section
+    from slfm_cli.report.protocol import prepare
+    from slfm_cli.report.sources import _figure_points, sources_section
 
     keys = {"backend": "d3il", "l3_radius": 0.025}
     sources = pd.DataFrame({"method": "slfm", "seed": 0, "state": [0, 1, 0, 1], "handle_a": 0, "handle_b": 1,

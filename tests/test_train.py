@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from slfm_cli import checkpoint, config
-from slfm_cli import train as train_mod
-from slfm_cli.data import Dataset
-from slfm_cli.tables import read_table
-from slfm_cli.train import LOG_FILE, TrainingError, train
+from slfm_cli.core import checkpoint, config
+from slfm_cli.core import train as train_mod
+from slfm_cli.core.data import Dataset
+from slfm_cli.core.tables import read_table
+from slfm_cli.core.train import LOG_FILE, TrainingError, train
 from tasks.crossing import CrossingTask
 
 TASK = CrossingTask()

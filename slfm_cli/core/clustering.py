@@ -1,7 +1,7 @@
 """Global action clusters for the global-source baselines (MM-FM, modal coupling).
 
 Seeded k-means++ / Lloyd and an isotropic Gaussian mixture by EM; all randomness from
-`slfm_cli.rng` streams.
+`slfm_cli.core.rng` streams.
 """
 
 from __future__ import annotations

@@ -17,7 +17,7 @@ from pathlib import Path
 PACKAGES = ("slfm", "torch", "numpy", "mujoco", "pandas", "pyarrow")
 
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @functools.cache

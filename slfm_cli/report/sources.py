@@ -6,10 +6,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from .report import _mean_spread
-from .report_avoiding import BACKEND_LABELS, LABELS
-from .report_protocol import METHOD_ORDER, _base_preset, interval, prepare
-from .tables import save_figure
+from .common import BACKEND_LABELS, LABELS, base_preset, interval, mean_spread, save_figure
+from .protocol import METHOD_ORDER, prepare
 
 COLUMNS = ("pi_entropy", "sigma", "mean_gap", "handle_shift_rms", "noise_shift_rms", "ratio", "lift_gap")
 
@@ -69,7 +67,7 @@ def sources_section(sources: pd.DataFrame, pairs: pd.DataFrame | None, group: li
                                  isinstance(v, float) else f"`{v}`" for k, v in keys.items())
             lines.append(f"| {LABELS.get(method, method)} | {setting} | {len(per_seed)} | "
                          f"{g.groupby('seed').state.nunique().min()} | "
-                         + " | ".join(_mean_spread(per_seed[c]) for c in COLUMNS)
+                         + " | ".join(mean_spread(per_seed[c]) for c in COLUMNS)
                          + f" | {_chunk_ratios(pairs, method, keys)} |")
     lines.append("")
     if out is not None and pairs is not None:
@@ -93,7 +91,7 @@ def _figure_points(sources: pd.DataFrame, pairs: pd.DataFrame, group: list[str])
     for values, ratio in ratios.items():
         keys = _keys(group, values)
         mine = depth[(depth.method == "slfm") & _matching(depth, keys)]
-        base = {**keys, "preset": _base_preset(str(keys.get("preset", "")))}
+        base = {**keys, "preset": base_preset(str(keys.get("preset", "")))}
         fm = depth[(depth.method == "fm") & _matching(depth, base)]
         for rule, g in mine.groupby("decision_rule"):
             for arm, rows_of in (("handle", g[g.intervention == "change_handle"]),
@@ -127,7 +125,7 @@ def separation_figure(points: pd.DataFrame, target: Path) -> None:
             if d.empty:
                 continue
             if arm == "FM noise":  # one FM per base preset: its rate as a level, not a curve
-                for i, (base, b) in enumerate(d.groupby(d.setting.map(_base_preset), sort=True)):
+                for i, (base, b) in enumerate(d.groupby(d.setting.map(base_preset), sort=True)):
                     ax.axhline(b["mean"].iloc[0], color=colour, lw=1, ls="--", label=arm if i == 0 else None)
                     ax.annotate(f"FM ({base})", (1, b["mean"].iloc[0]), xycoords=("axes fraction", "data"),
                                 fontsize=6, ha="right", va="bottom", color=colour)

@@ -62,18 +62,3 @@ def table_kind(path: Path) -> str | None:
     except (OSError, pa.ArrowInvalid):
         return None
     return json.loads(raw).get("kind") if raw else None
-
-
-def save_figure(fig, target: Path, rect: tuple[float, float, float, float] | None = None) -> None:
-    """Write a matplotlib figure as PNG atomically and close it; `rect`: the part of the figure
-    the panels are laid out in (room for a figure legend)."""
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout(rect=rect)
-    tmp = atomic_path(target)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-        plt.close(fig)

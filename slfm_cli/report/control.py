@@ -7,8 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .report_avoiding import BACKEND_LABELS, GROUP, LABELS
-from .tables import save_figure
+from .common import BACKEND_LABELS, GROUP, LABELS, save_figure
 
 # The paper's selector results on D3IL Avoiding: joint route-and-task success over this many target routes.
 PAPER_BREADTH = {10: 1.0, 15: 0.933, 24: 0.917}
@@ -79,7 +78,8 @@ def route_figure(run: pd.DataFrame, target: Path) -> None:
     from matplotlib.collections import LineCollection
     from matplotlib.patches import Circle
 
-    from tasks.avoiding import SUCCESS_Y, obstacle_table
+    from tasks.avoiding import SUCCESS_Y
+    from tasks.avoiding_scene import obstacle_table
 
     run = run.sort_values("target")
     n_cols = 6

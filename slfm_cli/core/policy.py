@@ -7,7 +7,7 @@ velocity `ubar = xbar1 - xbar0`, and trains one field `v(xbar_t, t, s)` that nev
 the handle. Each variant overrides one piece: the source (`source`), or the lift size.
 
 Nothing here draws random numbers: every sampler and loss takes its noise, uniforms
-and times from the caller, who draws them from `slfm_cli.rng` streams.
+and times from the caller, who draws them from `slfm_cli.core.rng` streams.
 """
 
 from __future__ import annotations

@@ -8,39 +8,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .report_protocol import interval
-from .tables import save_figure
+from .common import interval, save_figure
 
 # The paper's PushT column (mean max coverage)
 PAPER_PUSHT = {"fm": 0.801, "cpd": 0.814, "mm-fm": 0.279, "modal-coupling": 0.839, "z-field": 0.833, "slfm": 0.852}
 ORDER = ["fm", "cpd", "mm-fm", "modal-coupling", "z-field", "slfm-nolift", "slfm"]
 KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_noise", "same_noise", "same_handle"]
-
-
-def recipe_of(config: dict) -> str:
-    """'PRESET, N epochs': the preset whose values the stored config carries apart from the epoch
-    count (named changes beside it, or 'custom'; see preset_of), and the epochs it trained for."""
-    from tasks.pusht_task import PushTTask
-
-    from .config import preset_of
-
-    preset = preset_of(config, PushTTask().defaults(), ignore=("epochs",))
-    return f"{preset}, {int(config.get('train', {}).get('epochs', 0))} epochs"
-
-
-def label_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
-    """The training recipe of every PushT row (from the table's stored config)."""
-    from .tables import TableError
-
-    config = meta.get("config") or {}
-    if not isinstance(config, dict) or not all(isinstance(config.get(s, {}), dict)
-                                               for s in ("model", "loss", "train")):
-        raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
-    try:
-        recipe = recipe_of(config)
-    except (TypeError, ValueError, AttributeError, KeyError):
-        raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
-    return df.assign(recipe=recipe)
 
 
 def _ordered(methods) -> list[str]:

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import rng
-from .tables import atomic_path, save_figure
+from ..core import rng
+from ..core.tables import atomic_path
+from .common import save_figure
 
 MAX_STEP = 75
 N_BOOT = 100

@@ -12,13 +12,19 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .report_avoiding import BACKEND_LABELS, GROUP, LABELS, PAPER_INTERVENTION
-from .tables import save_figure
+from .common import BACKEND_LABELS, GROUP, LABELS, base_preset, interval, save_figure, two_level_bootstrap
 
 METRICS = ("future_sep_m", "route_changed", "both_success", "both_success_route_change")
-N_BOOTSTRAP = 2000
 KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_noise", "same_noise", "same_handle"]
 METHOD_ORDER = ["fm", "cpd", "z-field", "mm-fm", "modal-coupling", "slfm-nolift", "slfm"]  # the paper's order
+# The paper's same-prefix intervention table: future sep. (m), route changed, both success,
+# both-success route change.
+PAPER_INTERVENTION = {
+    ("fm", "noise_resample"): (0.190, 0.767, 0.428, 0.286),
+    ("z-field", "change_z"): (0.273, 0.930, 0.455, 0.421),
+    ("slfm", "same_handle"): (0.000, 0.000, 0.787, 0.000),
+    ("slfm", "change_handle"): (0.287, 0.911, 0.639, 0.578),
+}
 CHANGED = {"slfm": "change_handle", "fm": "noise_resample", "z-field": "change_z"}
 
 
@@ -34,39 +40,6 @@ def prepare(pairs: pd.DataFrame) -> pd.DataFrame:
     df["both_fail_route_change"] = df.route_changed * (~df.success_a & ~df.success_b)
     df["cluster"] = df.seed.astype(str) + "/" + df.state_id.astype(str)
     return df
-
-
-def two_level_bootstrap(values: np.ndarray, seeds: np.ndarray, states: np.ndarray, purpose: str,
-                        n_boot: int = N_BOOTSTRAP) -> np.ndarray:
-    """Bootstrap replicates of the mean: seeds drawn with replacement, then states within each drawn seed."""
-    from . import rng
-
-    seed_ids = np.unique(seeds)
-    per_seed = []
-    for s in seed_ids:
-        sel = seeds == s
-        ids, inverse = np.unique(states[sel], return_inverse=True)
-        per_seed.append((np.bincount(inverse, weights=values[sel], minlength=len(ids)),
-                         np.bincount(inverse, minlength=len(ids)).astype(float)))
-    pick_seed = np.minimum((rng.uniform(0, np.arange(n_boot), 0, f"report/bootstrap2/{purpose}/seeds", len(seed_ids))
-                            * len(seed_ids)).astype(np.int64), len(seed_ids) - 1)
-    sums, counts = np.zeros(n_boot), np.zeros(n_boot)
-    for slot in range(len(seed_ids)):
-        u = rng.uniform(0, np.arange(n_boot), slot + 1, f"report/bootstrap2/{purpose}/states",
-                        max(len(c) for _, c in per_seed))
-        for j, (s_sums, s_counts) in enumerate(per_seed):
-            chosen = pick_seed[:, slot] == j
-            if not chosen.any():
-                continue
-            pick = np.minimum((u[chosen, : len(s_counts)] * len(s_counts)).astype(np.int64), len(s_counts) - 1)
-            sums[chosen] += s_sums[pick].sum(1)
-            counts[chosen] += s_counts[pick].sum(1)
-    return sums / counts
-
-
-def interval(values: np.ndarray, seeds: np.ndarray, states: np.ndarray, purpose: str) -> tuple[float, float]:
-    lo, hi = np.percentile(two_level_bootstrap(values, seeds, states, purpose), [2.5, 97.5])
-    return float(lo), float(hi)
 
 
 def _rule_order(df: pd.DataFrame) -> list[str]:
@@ -133,11 +106,6 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
     return "\n".join(lines)
 
 
-def _base_preset(preset: str) -> str:
-    """'cpu + model.sigma_iso=1.0' -> 'cpu': the preset an FM baseline of that setting is trained with."""
-    return preset.split(" + ")[0]
-
-
 def settings_section(df: pd.DataFrame) -> list[str]:
     """Issue 10's diagnosis: per depth, how the handle's effect moves with the SL-FM setting and window.
 
@@ -166,7 +134,7 @@ def settings_section(df: pd.DataFrame) -> list[str]:
             for setting in settings.sort_values(["preset", "window"]).itertuples():
                 mine = block[(block.decision_rule == rule) & (block.preset == setting.preset)
                              & (block.window == setting.window)]
-                base = fm[(fm.decision_rule == rule) & (fm.preset == _base_preset(setting.preset))
+                base = fm[(fm.decision_rule == rule) & (fm.preset == base_preset(setting.preset))
                           & (fm.window == setting.window)]
                 if mine.empty:
                     continue
@@ -205,7 +173,8 @@ def branch_figure(df: pd.DataFrame, target: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tasks.avoiding import SUCCESS_Y, obstacle_table
+    from tasks.avoiding import SUCCESS_Y
+    from tasks.avoiding_scene import obstacle_table
 
     paths = df[df.path.notna()]
     methods = [m for m in METHOD_ORDER if m in set(paths.method)]

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .tables import save_figure
+from .common import BACKEND_LABELS, GROUP, LABELS, save_figure
 
 # The paper's "D3IL Avoiding results" table: (success, route entropy).
 PAPER_AVOIDING = {
@@ -16,8 +16,6 @@ PAPER_AVOIDING = {
     "slfm-nolift": (0.733, 0.907), "slfm": (0.825, 0.921),
     "z-field": (0.708, None),  # the paper's benchmark-comparison table gives its Avoiding success only
 }
-LABELS = {"slfm": "SL-FM", "slfm-nolift": "SL-FM w/o lift", "fm": "FM", "cpd": "CPD", "mm-fm": "MM-FM",
-          "modal-coupling": "Modal coupling", "z-field": "z-cond. field", "bet": "BeT", "ibc": "IBC"}
 
 
 def _fmt(values: np.ndarray) -> str:
@@ -26,8 +24,6 @@ def _fmt(values: np.ndarray) -> str:
     return f"{values.mean():.3f} ± {values.std(ddof=1):.3f}"
 
 
-GROUP = ["backend", "l3_radius", "preset"]  # a report row never mixes these
-BACKEND_LABELS = {"d3il": "D3IL Panda", "pointmass": "point-mass surrogate"}
 
 
 def per_seed(episodes: pd.DataFrame) -> pd.DataFrame:
@@ -91,7 +87,8 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from tasks.avoiding import SUCCESS_Y, obstacle_table
+    from tasks.avoiding import SUCCESS_Y
+    from tasks.avoiding_scene import obstacle_table
 
     methods = [m for m in PAPER_AVOIDING if m in set(steps.method)] + sorted(
         set(steps.method) - set(PAPER_AVOIDING))
@@ -121,13 +118,3 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
         ax.set_ylim(0.18, 0.82)
         ax.set_aspect("equal")
     save_figure(fig, target)
-
-
-# The paper's same-prefix intervention table: future sep. (m), route changed, both success,
-# both-success route change.
-PAPER_INTERVENTION = {
-    ("fm", "noise_resample"): (0.190, 0.767, 0.428, 0.286),
-    ("z-field", "change_z"): (0.273, 0.930, 0.455, 0.421),
-    ("slfm", "same_handle"): (0.000, 0.000, 0.787, 0.000),
-    ("slfm", "change_handle"): (0.287, 0.911, 0.639, 0.578),
-}

@@ -1,0 +1,55 @@
+"""`slfm report`: every aggregate is computed here, from stored per-sample/per-episode tables.
+
+One module per section (crossing, avoiding, mi, protocol, sources, pusht, control), the shared
+helpers in `common`, the reading of the tables in `loading`; `build_report` is the one entry.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from ..core.tables import atomic_path
+from .avoiding import avoiding_section
+from .common import GROUP
+from .control import control_section
+from .crossing import crossing_section
+from .loading import collect
+from .mi import mi_section
+from .protocol import intervention_section
+from .pusht import pusht_intervention_section, pusht_section
+from .sources import sources_section
+
+__all__ = ["build_report", "collect"]
+
+
+def build_report(dirs: list[Path], out: Path) -> str:
+    tables = collect(dirs)
+    sections = ["# slfm report"]
+    if "crossing_samples" in tables:
+        sections.append(crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out))
+    if "avoiding_episodes" in tables:
+        sections.append(avoiding_section(tables["avoiding_episodes"], tables.get("avoiding_steps"), out))
+        sections.append(mi_section(tables["avoiding_episodes"], out))
+    if "avoiding_interventions" in tables:
+        sections.append(intervention_section(tables["avoiding_interventions"], out))
+    if "avoiding_sources" in tables:
+        sections.append(sources_section(tables["avoiding_sources"], tables.get("avoiding_interventions"), GROUP,
+                                        "D3IL Avoiding", out))
+    if "pusht_episodes" in tables:
+        sections.append(pusht_section(tables["pusht_episodes"]))
+    if "pusht_interventions" in tables:
+        sections.append(pusht_intervention_section(tables["pusht_interventions"], out))
+    if "pusht_sources" in tables:
+        sections.append(sources_section(tables["pusht_sources"], None, ["recipe"], "PushT"))
+    if "avoiding_control" in tables:
+        sections.append(control_section(tables["avoiding_control"], out))
+    text = "\n\n".join(s for s in sections if s).strip() + "\n"
+    target = out / "report.md"
+    tmp = atomic_path(target)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return text
