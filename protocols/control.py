@@ -27,13 +27,15 @@ import pandas as pd
 
 from slfm_cli.core import rng
 from slfm_cli.core.checkpoint import Checkpoint
-from slfm_cli.core.config import ConfigError
+from slfm_cli.core.config import MAX_SEED, ConfigError
 from tasks.avoiding import AvoidingEnv, route_string
 
 from .rollout import CallLog, OpenLoopSchedule, Rollouts, StepLog, per_row
 
 ALL_ROUTES = tuple(f"{a}{b}{c}" for a in range(2) for b in range(3) for c in range(4))
 SEARCHES = ("exhaustive", "cem")
+MIN_TEST_EPISODES = 32  # held-out streams per target: fewer make its test success rate too coarse to compare
+MAX_RANGE_EPISODES = 100_000  # a range's rollouts run as one batch (as deploy --episodes)
 NO_PATH = {"path_episode": -1, "path": None, "path_handle": None, "path_decisions": None}  # rows with no figure path
 
 
@@ -66,14 +68,17 @@ def parse_targets(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(targets))
 
 
-def parse_range(text: str, option: str) -> tuple[int, int]:
-    """'A-B' -> [A, B] inclusive as the half-open (A, B + 1)."""
+def parse_range(text: str, option: str, at_least: int = 1) -> tuple[int, int]:
+    """'A-B' -> [A, B] inclusive as the half-open (A, B + 1), holding at_least to MAX_RANGE_EPISODES ids."""
     try:
         a, b = (int(x) for x in text.split("-"))
     except ValueError:
         raise ConfigError(f"{option} must be a range A-B of episode ids, got '{text}'") from None
-    if not 0 <= a <= b:
-        raise ConfigError(f"{option} must be a range A-B with 0 <= A <= B, got '{text}'")
+    if not 0 <= a <= b < MAX_SEED:
+        raise ConfigError(f"{option} must be a range A-B with 0 <= A <= B < 2**63-1, got '{text}'")
+    if not at_least <= b + 1 - a <= MAX_RANGE_EPISODES:
+        raise ConfigError(f"{option} must hold {at_least} to {MAX_RANGE_EPISODES} episodes, got '{text}' "
+                          f"({b + 1 - a})")
     return a, b + 1
 
 

@@ -3,7 +3,8 @@
 1. Matched states. Free rollouts of episodes 0, 1, ... (the deployment streams). A decision
    rule names the decision call of an episode: its first policy call, at or after call
    `min_prefix_calls`, whose handle distribution pi(.|s) has entropy at least
-   `entropy_threshold * ln K` (methods without a handle prior skip that test) and whose
+   `entropy_threshold * ln K` (methods without a handle prior skip that test, so their rows
+   record threshold 0; the default is 0.5 for `band` and 0 for `depth`) and whose
    observed TCP y
    - `band`: lies in the pre-obstacle band [-0.30, -0.02] (the paper's wording; the start
      y = -0.28 lies in it, so with the default threshold this is usually the first call);
@@ -58,6 +59,10 @@ from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog, per
 BAND = (-0.30, -0.02)
 PATH_STATES = 4  # per rule, the first matched states whose exact-control rows keep the branch's TCP path
 DECISION_RULES = ("band", "depth")
+# Default entropy threshold (fraction of ln K) per rule family. The depth rule's decision is defined by
+# the depth alone: a threshold there would pick other states for a method with a handle prior than for
+# one without, and the contrast between them would compare two different sets of decision states.
+DEFAULT_ENTROPY_THRESHOLD = {"band": 0.5, "depth": 0.0}
 NOISE_CONTROL = "same_handle_new_noise"
 
 
@@ -66,13 +71,17 @@ class InterveneConfig:
     pairs: tuple[tuple[int, int], ...]
     window: int = 5
     n_states: int = 64  # matched states per decision rule (per depth)
-    entropy_threshold: float = 0.5  # fraction of ln K
+    entropy_threshold: float | None = None  # fraction of ln K; None: the rule family's default
     candidates: int = 0  # free episodes searched for matched states; 0 = 4 * n_states
     chunk: int = 40  # matched states per resumable part: 40 x 12 branches = a 480-row batch
     seed: int = 0
     decision: str = "band"
     depths: tuple[float, ...] = ()  # decision == "depth": observed y each prefix must reach
     min_prefix_calls: int = 0
+
+    def __post_init__(self) -> None:
+        if self.entropy_threshold is None:
+            object.__setattr__(self, "entropy_threshold", DEFAULT_ENTROPY_THRESHOLD.get(self.decision, 0.0))
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -262,6 +271,7 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
             (final.env.steps - start_steps).sum())
         runner_timing["replay_steps"] = runner_timing.get("replay_steps", 0) + int(prefix.env.steps.sum())
     traj = [obs[:, AvoidingEnv.POSITION] for obs in per_row(steps, len(plan.take))]
+    threshold = float(cfg.entropy_threshold) if ck.policy.has_handles else 0.0  # no prior: no entropy test
     routes = [route_string(row) for row in final.env.route_digits]
     at_decision = [route_string(row) for row in prefix.env.route_digits]
     out = []
@@ -273,6 +283,7 @@ def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physic
                         "decision_depth": st.decision_depth, "episode": st.episode,
                         "decision_call": st.decision_call, "decision_step": st.decision_step,
                         "decision_entropy": st.decision_entropy, "decision_state": key,
+                        "entropy_threshold": threshold, "min_prefix_calls": cfg.min_prefix_calls,
                         "route_at_decision": at_decision[s_idx],
                         "intervention": kind, "handle_a": ha, "handle_b": hb,
                         "route_a": routes[ra], "route_b": routes[rb],
@@ -396,10 +407,30 @@ def _check_parts(parts: Path, args: dict, run_id: str) -> None:
             raise ConfigError(f"{parts} holds parts of a run with other arguments ({path.name}); {fix}")
 
 
-def _read_part(path: Path, run_id: str) -> pd.DataFrame:
+def _rows_digest(df: pd.DataFrame) -> str:
+    """A digest of a part's rows: every column's values as Arrow holds them, which a Parquet round trip keeps."""
+    import pyarrow as pa
+
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    digest = hashlib.sha256()
+    for name in table.column_names:
+        digest.update(json.dumps([name, table.column(name).to_pylist()], default=str).encode())
+    return digest.hexdigest()
+
+
+def _write_part(df: pd.DataFrame, path: Path, kind: str, config: dict, run_id: str) -> None:
+    """A part carrying its run identity, its row count and the digest of its rows."""
+    write_table(df, path, kind, config, {"run_id": run_id, "rows": len(df), "rows_sha256": _rows_digest(df)})
+
+
+def _read_part(path: Path, run_id: str) -> pd.DataFrame | None:
+    """The rows of a part of this run, or None when they are not the rows it was written with (cut, edited,
+    or a part without a row digest): such a part is recomputed."""
     df, meta = read_table(path)
     if meta.get("run_id") != run_id:
         raise ConfigError(f"{path} is a part of a run with other arguments; remove {path.parent} or use another --out")
+    if meta.get("rows") != len(df) or meta.get("rows_sha256") != _rows_digest(df):
+        return None
     return df
 
 
@@ -422,8 +453,9 @@ def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict
     says how to find states when there are none.
 
     The parts folder `out_dir/.intervene-TAG/` is locked while a run writes it (a second run on it
-    is refused); every part carries the run identity (a hash of the arguments) in its metadata and
-    is reused only by a run of the same identity.
+    is refused); every part carries the run identity (a hash of the arguments), its row count and a
+    digest of its rows in its metadata, is reused only by a run of the same identity, and is made
+    again when its rows fail that check (listed in the timing as `recomputed_parts`).
     """
     import glob
     import os
@@ -434,7 +466,6 @@ def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict
     parts = out_dir / f".intervene-{tag}"
     args = {"intervene": cfg.to_dict(), "checkpoint_config": ck.cfg.to_dict(), "epoch": ck.epoch, **env_columns}
     run_id = _run_id(args)
-    identity = {"run_id": run_id}
     lock = _lock_parts(parts)
     try:
         for trash in glob.glob(os.path.join(glob.escape(str(out_dir)), glob.escape(parts.name) + ".trash-*")):
@@ -444,11 +475,12 @@ def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict
             _write_args(parts / ARGS_FILE, args)
         timing: dict = {}
         states_file = parts / "states.parquet"
-        if states_file.exists():
-            states = _read_part(states_file, run_id)
-        else:
+        recomputed: list[str] = []  # parts whose rows failed their check: made again (the run is deterministic)
+        states = _read_part(states_file, run_id) if states_file.exists() else None
+        if states is None:
+            recomputed += [states_file.name] if states_file.exists() else []
             states = find_states(timing)
-            write_table(states, states_file, "intervene_states", ck.cfg.to_dict(), identity)
+            _write_part(states, states_file, "intervene_states", ck.cfg.to_dict(), run_id)
         if len(states) == 0:
             _discard_parts(parts)  # nothing to resume: a rerun with other arguments must not be refused
             raise ConfigError(f"no matched decision state found: {hint}")
@@ -460,13 +492,22 @@ def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict
 
         with Progress(disable=not progress) as bar:
             task = bar.add_task("matched states", total=len(states))
+            frames = []
             for i, chunk in enumerate(chunks):
                 part = parts / f"part-{i:04d}.parquet"
-                if not part.exists():
-                    write_table(run_part(chunk, timing), part, "intervene_part", ck.cfg.to_dict(), identity)
+                rows = _read_part(part, run_id) if part.exists() else None
+                if rows is None:
+                    recomputed += [part.name] if part.exists() else []
+                    _write_part(run_part(chunk, timing), part, "intervene_part", ck.cfg.to_dict(), run_id)
+                    rows = _read_part(part, run_id)  # as read back, so fresh and resumed parts concatenate alike
+                    if rows is None:
+                        raise ConfigError(f"{part} changed while it was written; is another process writing "
+                                          f"{parts}?")
+                frames.append(rows)
                 bar.update(task, advance=len(chunk))
-        table = pd.concat([_read_part(parts / f"part-{i:04d}.parquet", run_id) for i in range(len(chunks))],
-                          ignore_index=True)
+        if recomputed:
+            timing["recomputed_parts"] = recomputed
+        table = pd.concat(frames, ignore_index=True)
         for name, value in reversed(list(env_columns.items())):
             table.insert(0, name, value)
         table.insert(0, "seed", ck.cfg.seed)

@@ -29,28 +29,58 @@ def read_setpoints(path: Path) -> pd.DataFrame:
         raise DataError(f"setpoint file not found (or not a file): {path}")
     try:
         return pq.read_table(path).to_pandas()
-    except (OSError, pa.ArrowInvalid) as exc:
-        raise DataError(f"cannot read setpoint file {path}: {exc}") from None
+    except (OSError, pa.ArrowException) as exc:
+        raise DataError(f"cannot read setpoint file {path}: {str(exc).splitlines()[0][:200]}") from None
+
+
+def _integer_column(df: pd.DataFrame, name: str) -> np.ndarray:
+    """Column name as int64, refusing missing values and anything but integers (floats only if whole)."""
+    column = df[name]
+    if column.isna().any():
+        raise DataError(f"setpoint table: column '{name}' has {int(column.isna().sum())} missing (null/NaN) "
+                        "value(s); every row needs one")
+    if pd.api.types.is_bool_dtype(column) or not pd.api.types.is_numeric_dtype(column):
+        raise DataError(f"setpoint table: column '{name}' must hold integers, not {column.dtype} values")
+    values = column.to_numpy()
+    if values.dtype.kind == "f":
+        if not (np.isfinite(values) & (values == np.round(values)) & (np.abs(values) < 2.0**53)).all():
+            raise DataError(f"setpoint table: column '{name}' must hold integers, found non-integral values")
+    elif values.dtype.kind == "u" and (values > np.iinfo(np.int64).max).any():
+        raise DataError(f"setpoint table: column '{name}' holds values beyond int64")
+    return values.astype(np.int64)
+
+
+def _float_column(df: pd.DataFrame, name: str) -> np.ndarray:
+    column = df[name]
+    if pd.api.types.is_bool_dtype(column) or not pd.api.types.is_numeric_dtype(column):
+        raise DataError(f"setpoint table: column '{name}' must hold numbers, not {column.dtype} values")
+    values = column.to_numpy(dtype=np.float64, na_value=np.nan)
+    if not np.isfinite(values).all():
+        raise DataError(f"setpoint table has non-finite des_x/des_y values (in '{name}')")
+    return values
 
 
 def setpoints_from_table(df: pd.DataFrame) -> tuple[list[int], list[np.ndarray]]:
-    """Episode ids and (T_i, 2) setpoint arrays from a table with SETPOINT_COLUMNS."""
+    """Episode ids and (T_i, 2) setpoint arrays from a table with SETPOINT_COLUMNS.
+
+    Every row counts: episode and step must be integers in every row (a null episode is refused,
+    not dropped) and des_x/des_y finite numbers."""
     missing = [c for c in SETPOINT_COLUMNS if c not in df.columns]
     if missing:
         raise DataError(f"setpoint table lacks column(s) {', '.join(missing)} (needs {', '.join(SETPOINT_COLUMNS)})")
     if len(df) == 0:
         raise DataError("setpoint table has no rows")
-    xy = df[["des_x", "des_y"]].to_numpy(dtype=np.float64)
-    if not np.isfinite(xy).all():
-        raise DataError("setpoint table has non-finite des_x/des_y values")
+    episode_ids, steps = _integer_column(df, "episode"), _integer_column(df, "step")
+    xy = np.stack([_float_column(df, "des_x"), _float_column(df, "des_y")], axis=1)
+    order = np.lexsort((steps, episode_ids))
+    episode_ids, steps, xy = episode_ids[order], steps[order], xy[order]
+    unique, starts, counts = np.unique(episode_ids, return_index=True, return_counts=True)
     episodes, sequences = [], []
-    for episode, group in df.groupby("episode", sort=True):
-        steps = group["step"].to_numpy()
-        if not np.array_equal(np.sort(steps), np.arange(len(steps))):
-            raise DataError(f"setpoint table: episode {episode} has steps that are not 0..{len(steps) - 1}")
-        order = np.argsort(steps)
-        episodes.append(int(episode))
-        sequences.append(group[["des_x", "des_y"]].to_numpy(dtype=np.float64)[order])
+    for episode, start, count in zip(unique.tolist(), starts, counts, strict=True):
+        if not np.array_equal(steps[start:start + count], np.arange(count)):
+            raise DataError(f"setpoint table: episode {episode} has steps that are not 0..{count - 1}")
+        episodes.append(episode)
+        sequences.append(xy[start:start + count])
     return episodes, sequences
 
 

@@ -8,5 +8,5 @@ if [ ! -x .venv/bin/python ]; then
     "$PY" -m venv .venv
 fi
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q "torch==${SLFM_TORCH_VERSION:-2.13.0}"
+.venv/bin/python -m pip install -q "torch==2.13.0"  # the pin in pyproject.toml
 .venv/bin/python -m pip install -q -e ".[dev]"

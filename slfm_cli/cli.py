@@ -2,19 +2,120 @@
 
 from __future__ import annotations
 
+import errno
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
 
 import typer
-
-app = typer.Typer(add_completion=False, no_args_is_help=True,
-                  help="Evaluation harness for source-intervenable flow-matching policies (SL-FM).")
+from typer.core import TyperCommand
 
 
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code=1)
+
+
+MAX_NAME_BYTES = 255  # a longer path component is ENAMETOOLONG on every Linux file system
+MAX_PATH_BYTES = 4095  # PATH_MAX less the terminating NUL
+# What torch's and safetensors' writers say when a write finds the device full (their errors carry no
+# errno): torch's stream writer reports the short write as "unexpected pos" or "file write failed"
+DISK_FULL_TEXTS = ("No space left on device", "StorageFull", "file write failed", "unexpected pos")
+
+
+def _shown(path) -> str:
+    """A path as an error line can print it: undecodable bytes as \\x escapes, long components shortened."""
+    parts = os.fsencode(path).decode("utf-8", "backslashreplace").split("/")
+    return "/".join(part if len(part) <= 64 else f"{part[:30]}...({len(part)} characters)" for part in parts)
+
+
+def _path_problem(path) -> str | None:
+    """Why `path` cannot be used as a file name here (tables and reports record paths as UTF-8 text), or None."""
+    raw = os.fsencode(path)
+    try:
+        os.fspath(path).encode("utf-8")
+    except UnicodeEncodeError:
+        return "is not valid UTF-8"
+    if b"\0" in raw:
+        return "contains a NUL byte"
+    longest = max(len(part) for part in raw.split(b"/"))
+    if longest > MAX_NAME_BYTES:
+        return f"has a component of {longest} bytes (at most {MAX_NAME_BYTES})"
+    if len(raw) > MAX_PATH_BYTES:
+        return f"is {len(raw)} bytes long (at most {MAX_PATH_BYTES})"
+    return None
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+
+
+def _is_disk_full(exc: BaseException) -> bool:
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return True
+        if any(text in str(exc) for text in DISK_FULL_TEXTS):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _disk_full_message(exc: BaseException, params: dict) -> str:
+    """One line naming the folder a write filled (the error's file, else the command's output folder),
+    its free space and, where a checkpoint is there already, the space the next one needs."""
+    import shutil
+
+    from slfm_cli.core import checkpoint
+
+    file = next((e.filename for e in (exc, exc.__cause__, exc.__context__)
+                 if isinstance(e, OSError) and e.filename), None)
+    given = next((params[name] for name in ("out", "results", "runs") if params.get(name)), None)
+    folder = Path(os.fsdecode(file)).parent if file else Path(given) if given else (params.get("dirs") or [Path()])[0]
+    try:
+        free = f"{_size(shutil.disk_usage(folder).free)} free"
+    except OSError:
+        free = "free space unknown"
+    held = sum((folder / name).stat().st_size for name in (checkpoint.MODEL_FILE, checkpoint.TRAIN_STATE_FILE,
+                                                            checkpoint.LOG_FILE) if (folder / name).is_file())
+    need = f"; a checkpoint takes about {_size(held)}" if held else ""
+    return f"no space left on the device of {_shown(folder)} ({free}{need}): free space there or write elsewhere"
+
+
+def _option_name(param) -> str:
+    return next((opt for opt in param.opts if opt.startswith("--")), param.name.upper())
+
+
+class _Command(TyperCommand):
+    """What every command shares: its path options checked before it runs, and a full disk met while it
+    writes turned into one error line (the writers leave no half-written file: temporary siblings)."""
+
+    def invoke(self, ctx):
+        for param in self.params:
+            value = ctx.params.get(param.name)
+            for path in value if isinstance(value, list | tuple) else [value]:
+                problem = _path_problem(path) if isinstance(path, Path) else None
+                if problem:
+                    _fail(f"{_option_name(param)} {_shown(path)} {problem}")
+        try:
+            return super().invoke(ctx)
+        except Exception as exc:
+            if not _is_disk_full(exc):
+                raise
+            _fail(_disk_full_message(exc, ctx.params))
+
+
+class _App(typer.Typer):
+    def command(self, *args, **kwargs):
+        kwargs.setdefault("cls", _Command)
+        return super().command(*args, **kwargs)
+
+
+app = _App(add_completion=False, no_args_is_help=True,
+           help="Evaluation harness for source-intervenable flow-matching policies (SL-FM).")
 
 
 MAX_EPISODES = 100_000  # deploy --episodes: all rollouts run as one batch
@@ -26,28 +127,37 @@ def _path_text(value):
     return value
 
 
-def _output_dir(value, option: str) -> Path:
-    """The output folder named by `option`, checked before any work: created when missing, then
-    tested for writability (a temporary file is made and removed in it). An empty path, a file,
-    a path below a file or a folder that cannot be written is one error line naming it."""
-    import os
+def _output_dir(value, option: str, written: tuple[str, ...] = ("*.parquet",)) -> Path:
+    """The output folder named by `option`, checked before any work: a usable name (UTF-8, components
+    of at most 255 bytes), created when missing, tested for writability (a temporary file is made and
+    removed in it), and holding no folder where a file the command writes (the `written` patterns) goes.
+    Each refusal is one error line naming the folder."""
+    import fnmatch
     import tempfile
 
     if value is None or str(value) == "":
         _fail(f"{option} needs a folder, got an empty path")
+    problem = _path_problem(value)
+    if problem:
+        _fail(f"{option} {_shown(value)} {problem}")
     path = Path(value)
     if path.exists() and not path.is_dir():
-        _fail(f"{option} {path} is not a folder (a file is in the way)")
+        _fail(f"{option} {_shown(path)} is not a folder (a file is in the way)")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        _fail(f"{option} {path}: cannot create the folder ({exc.strerror or type(exc).__name__})")
+        _fail(f"{option} {_shown(path)}: cannot create the folder ({exc.strerror or type(exc).__name__})")
     try:
         fd, probe = tempfile.mkstemp(prefix=".slfm-write-check-", dir=path)
         os.close(fd)
         os.unlink(probe)
     except OSError as exc:
-        _fail(f"{option} {path} is not writable ({exc.strerror or type(exc).__name__})")
+        _fail(f"{option} {_shown(path)} is not writable ({exc.strerror or type(exc).__name__})")
+    with os.scandir(path) as entries:
+        blocked = sorted(e.name for e in entries if e.is_dir() and any(fnmatch.fnmatch(e.name, p) for p in written))
+    if blocked:
+        _fail(f"{option} {_shown(path)} holds a folder named {_shown(blocked[0])} where a result file of that "
+              "name is written; move it away")
     return path
 
 
@@ -153,6 +263,7 @@ def train(
         cfg = t.resolve(config_mod.build(task_name, "slfm", 0, t.defaults(), preset, toml, overrides), data)
         if cfg.task != t.name:
             raise config_mod.ConfigError(f"the config names task '{cfg.task}' but trains '{t.name}'")
+        config_mod.check_training_memory(cfg)
         out = _output_dir(out, "--out")
         model_file = out / "model.safetensors"
         if model_file.exists() and not resume:
@@ -161,8 +272,12 @@ def train(
         result = run_train(cfg, dataset, out, resume=resume, progress=progress)
     except _known_errors() as exc:
         _fail(str(exc))
-    typer.echo(f"trained {cfg.method} on {cfg.task} (seed {cfg.seed}) for {result.epochs} epochs "
-               f"in {result.seconds:.1f} s -> {out / 'model.safetensors'}")
+    if result.trained == 0:
+        typer.echo(f"nothing trained: {out / 'model.safetensors'} already holds all {result.epochs} epochs of "
+                   f"{cfg.method} on {cfg.task} (seed {cfg.seed})")
+        return
+    typer.echo(f"trained {cfg.method} on {cfg.task} (seed {cfg.seed}) for {result.trained} epochs (now at "
+               f"{result.epochs}) in {result.seconds:.1f} s -> {out / 'model.safetensors'}")
 
 
 @app.command()
@@ -189,7 +304,7 @@ def deploy(
     try:
         from slfm_cli.core import checkpoint as ck_mod
         from slfm_cli.core.config import ConfigError, check_seed
-        from slfm_cli.core.tables import write_table
+        from slfm_cli.core.tables import commit_tables
 
         if not 1 <= samples <= MAX_SAMPLES:
             raise ConfigError(f"--samples must lie in [1, {MAX_SAMPLES}], got {samples}")
@@ -200,18 +315,23 @@ def deploy(
         if seed is not None:
             check_seed(seed, "--seed")
         check_seed(first_seed, "--first-seed")
-        ck = ck_mod.load(checkpoint, expect_task=task)
+        from tasks.registry import load_checkpoint
+
+        ck = load_checkpoint(checkpoint, expect_task=task)
         cfg = ck.cfg
         eval_seed = cfg.seed if seed is None else seed
         tag = f"{cfg.method}-s{cfg.seed}" + ("" if eval_seed == cfg.seed else f"-e{eval_seed}")
-        extra = {"checkpoint": str(checkpoint), "eval_seed": eval_seed}
+        # the tables of one deployment share its id (the run's config and this instant, hashed: no random
+        # draw) and are committed as one unit (see commit_tables)
+        extra = {"checkpoint": str(checkpoint), "eval_seed": eval_seed, "deployment": ck_mod.new_run_id(cfg)}
         if cfg.task == "crossing":
             from protocols.crossing_eval import sample_crossing
 
             out = _output_dir(out, "--out")
             table, path_table = sample_crossing(ck, eval_seed, samples, min(paths, samples))
-            write_table(table, out / f"crossing_samples-{tag}.parquet", "crossing_samples", cfg.to_dict(), extra)
-            write_table(path_table, out / f"crossing_paths-{tag}.parquet", "crossing_paths", cfg.to_dict(), extra)
+            commit_tables(out, f"deploy-crossing-{tag}", [
+                (table, f"crossing_samples-{tag}.parquet", "crossing_samples", cfg.to_dict(), extra),
+                (path_table, f"crossing_paths-{tag}.parquet", "crossing_paths", cfg.to_dict(), extra)])
             typer.echo(f"wrote {len(table)} samples to {out}")
         elif cfg.task == "pusht":
             from protocols.deploy_pusht import deploy_pusht
@@ -224,11 +344,9 @@ def deploy(
             out = _output_dir(out, "--out")
             episodes_df, steps_df, timing = deploy_pusht(ck, eval_seed, n, first_seed, keep_trajectories=trajectories)
             extra.update(timing=timing, backend="gym-pusht", simulator=simulator_version(), first_seed=first_seed)
-            write_table(episodes_df, out / f"pusht_episodes-{tag}.parquet", "pusht_episodes", cfg.to_dict(), extra)
-            if trajectories:
-                write_table(steps_df, out / f"pusht_steps-{tag}.parquet", "pusht_steps", cfg.to_dict(), extra)
-            else:
-                _drop_stale_steps(out / f"pusht_steps-{tag}.parquet")
+            _commit_deployment(out, f"deploy-pusht-{tag}", cfg.to_dict(), extra,
+                               (episodes_df, f"pusht_episodes-{tag}.parquet", "pusht_episodes"),
+                               (steps_df, f"pusht_steps-{tag}.parquet", "pusht_steps"))
             typer.echo(f"{n} episodes: mean max coverage {episodes_df.max_coverage.mean():.3f}, success "
                        f"{episodes_df.success.mean():.3f}; {timing['total_s']:.1f} s -> {out}")
         else:
@@ -244,29 +362,31 @@ def deploy(
             finally:
                 physics.close()
             extra.update(timing=timing, backend=physics.name, l3_radius=physics.l3_radius)
-            write_table(episodes_df, out / f"avoiding_episodes-{tag}.parquet", "avoiding_episodes",
-                        cfg.to_dict(), extra)
-            steps_file = out / f"avoiding_steps-{tag}.parquet"
-            if trajectories:
-                write_table(steps_df, steps_file, "avoiding_steps", cfg.to_dict(), extra)
-            else:
-                _drop_stale_steps(steps_file)
+            _commit_deployment(out, f"deploy-avoiding-{tag}", cfg.to_dict(), extra,
+                               (episodes_df, f"avoiding_episodes-{tag}.parquet", "avoiding_episodes"),
+                               (steps_df, f"avoiding_steps-{tag}.parquet", "avoiding_steps"))
             typer.echo(f"{episodes} episodes: success {episodes_df.success.mean():.3f}; "
                        f"{timing['total_s']:.1f} s -> {out}")
     except _known_errors() as exc:
         _fail(str(exc))
 
 
-def _drop_stale_steps(steps_file: Path) -> None:
-    """Remove an older deployment's per-step table of this tag: it would pair its rollouts with these."""
-    if not (steps_file.exists() or steps_file.is_symlink()):
-        return
+def _commit_deployment(out: Path, unit: str, config: dict, extra: dict, episodes, steps) -> None:
+    """Commit a deployment's episodes table and its per-step table (None: --no-trajectories, which
+    removes an older deployment's per-step table of this tag in the same unit) together."""
+    from slfm_cli.core.tables import commit_tables
+
+    (episodes_df, episodes_name, episodes_kind), (steps_df, steps_name, steps_kind) = episodes, steps
+    tables = [(episodes_df, episodes_name, episodes_kind, config, extra)]
+    if steps_df is not None:
+        tables.append((steps_df, steps_name, steps_kind, config, extra))
     try:
-        steps_file.unlink()
+        dropped = commit_tables(out, unit, tables, drop=() if steps_df is not None else (steps_name,))
     except OSError as exc:
-        _fail(f"cannot remove {steps_file}, an older deployment's per-step table of this tag "
-              f"({exc.strerror or type(exc).__name__}); remove it by hand")
-    typer.echo(f"removed {steps_file.name}: it held an older deployment's rollouts")
+        _fail(f"cannot write the tables of this deployment to {out} ({exc.strerror or type(exc).__name__}); "
+              f"an older deployment's tables of this tag are kept as they were")
+    for name in dropped:
+        typer.echo(f"removed {name}: it held an older deployment's rollouts")
 
 
 @app.command()
@@ -277,8 +397,9 @@ def intervene(
     window: Annotated[int, typer.Option(help="Policy calls the intervention lasts.")] = 5,
     states: Annotated[int | None, typer.Option(help="Matched decision states (default avoiding 64, pusht 50).")
                       ] = None,
-    entropy_threshold: Annotated[float, typer.Option(
-        help="Decision call: entropy of pi(.|s) at least this fraction of ln K.")] = 0.5,
+    entropy_threshold: Annotated[float | None, typer.Option(
+        help="Decision call: entropy of pi(.|s) at least this fraction of ln K (default: band 0.5, depth 0).")
+                                 ] = None,
     candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
     chunk: Annotated[int | None, typer.Option(help="Matched states per resumable part (default 40, pusht 10).")
                      ] = None,
@@ -305,15 +426,16 @@ def intervene(
         _fail(f"--task must be avoiding or pusht for intervene, got '{task}'")
     try:
         from slfm_cli.core import checkpoint as ck_mod
+        from tasks.registry import load_checkpoint
 
-        ck = ck_mod.load(checkpoint, expect_task=task)
+        ck = load_checkpoint(checkpoint, expect_task=task)
         if ck.cfg.task not in ("avoiding", "pusht"):
             raise ck_mod.CheckpointError(f"checkpoint {ck_mod.model_path(checkpoint)} was trained on task "
                                          f"'{ck.cfg.task}', not 'avoiding'")
     except _known_errors() as exc:
         _fail(str(exc))
     if ck.cfg.task == "pusht":
-        avoiding_only = {"--entropy-threshold": entropy_threshold != 0.5, "--decision": decision != "band",
+        avoiding_only = {"--entropy-threshold": entropy_threshold is not None, "--decision": decision != "band",
                          "--depths": depths != "", "--backend": backend is not None,
                          "--l3-radius": l3_radius is not None, "--allow-backend-change": allow_backend_change}
         given = [name for name, changed in avoiding_only.items() if changed]
@@ -334,7 +456,7 @@ def intervene(
             raise ConfigError(f"--min-prefix-calls must lie in [0, {MAX_STEPS})")
         if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
             raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
-        if not 0.0 <= entropy_threshold <= 1.0:
+        if entropy_threshold is not None and not 0.0 <= entropy_threshold <= 1.0:
             raise ConfigError("--entropy-threshold must lie in [0, 1]")
         if seed is not None:
             check_seed(seed, "--seed")
@@ -376,14 +498,15 @@ def sources(
     """Source separation: how far forcing another handle moves the source point, against a noise redraw."""
     try:
         from protocols.sources import require_handles, source_pairs, state_rows
-        from slfm_cli.core import checkpoint as ck_mod
         from slfm_cli.core.config import ConfigError
         from slfm_cli.core.tables import write_table
         from tasks.registry import get_task
 
         if not 1 <= states <= 100_000:
             raise ConfigError(f"--states must lie in [1, 100000], got {states}")
-        ck = ck_mod.load(checkpoint, expect_task=task)
+        from tasks.registry import load_checkpoint
+
+        ck = load_checkpoint(checkpoint, expect_task=task)
         require_handles(ck)  # before the dataset is read
         dataset = get_task(ck.cfg.task).dataset(ck.cfg, data)
         table = source_pairs(ck, dataset.obs, state_rows(len(dataset), states))
@@ -513,9 +636,15 @@ def control(
 ) -> None:
     """Route control: choose a handle schedule per target route on fit streams, evaluate on held-out ones."""
     try:
-        from protocols.control import SEARCHES, ControlConfig, free_baseline, parse_range, parse_targets
+        from protocols.control import (
+            MIN_TEST_EPISODES,
+            SEARCHES,
+            ControlConfig,
+            free_baseline,
+            parse_range,
+            parse_targets,
+        )
         from protocols.control import control as run_control
-        from slfm_cli.core import checkpoint as ck_mod
         from slfm_cli.core.config import ConfigError, check_seed
         from slfm_cli.core.tables import write_table
 
@@ -529,12 +658,15 @@ def control(
             raise ConfigError("need 1 <= --ppo-envs <= 4096 and --ppo-envs <= --ppo-steps <= 10000000")
         if not (1 <= elites <= population <= 4096 and 1 <= iterations <= 100):
             raise ConfigError("need 1 <= --elites <= --population <= 4096 and 1 <= --iterations <= 100")
-        fit, test = parse_range(fit_episodes, "--fit-episodes"), parse_range(test_episodes, "--test-episodes")
+        fit = parse_range(fit_episodes, "--fit-episodes")
+        test = parse_range(test_episodes, "--test-episodes", at_least=MIN_TEST_EPISODES)
         if fit[0] < test[1] and test[0] < fit[1]:
             raise ConfigError(f"--fit-episodes {fit_episodes} and --test-episodes {test_episodes} overlap: the "
                               "test streams must be held out")
         route_list = parse_targets(targets)
-        ck = ck_mod.load(checkpoint, expect_task="avoiding")
+        from tasks.registry import load_checkpoint
+
+        ck = load_checkpoint(checkpoint, expect_task="avoiding")
         if search is not None and not ck.policy.has_handles:
             raise ConfigError(f"method '{ck.cfg.method}' has no handles: --search does not apply (omit it for the "
                               "free-sampling baseline)")
@@ -571,6 +703,43 @@ def control(
         _fail(str(exc))
     reached = (table.test_success >= 0.5).sum() if "test_success" in table else 0
     typer.echo(f"{len(table)} targets: {reached} reached on held-out streams (test success >= 0.5) -> {target}")
+
+
+def _check_sweep_configs(task: str, methods: list[str], seed: int, preset: str | None, items: list[str]) -> None:
+    """Build every method's training config as its job's `slfm train` will, so that a bad --preset or
+    --set value (or a model too large to train here) is refused before the first job."""
+    from slfm_cli.core.config import build, check_training_memory
+    from tasks.registry import get_task
+
+    defaults, overrides = get_task(task).defaults(), _parse_sets(items)
+    for method in methods:
+        check_training_memory(build(task, method, seed, defaults, preset, None, overrides))
+
+
+def _check_sweep_protocol(task: str, states: int, window: int, depths: str | None,
+                          entropy_threshold: float | None) -> None:
+    """The options a sweep forwards to `slfm intervene`, checked as it checks them, before any training."""
+    from slfm_cli.core.config import ConfigError
+
+    if task == "pusht":
+        from tasks.pusht import MAX_STEPS
+
+        given = [name for name, value in (("--intervene-depths", depths),
+                                          ("--intervene-entropy-threshold", entropy_threshold)) if value is not None]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: Avoiding options of the protocol; --task pusht takes neither")
+    else:
+        from protocols.intervene import parse_depths
+        from tasks.avoiding import MAX_STEPS
+
+        if depths is not None:
+            parse_depths(depths, "depth")
+    if not 0 <= states <= 100_000:
+        raise ConfigError(f"--intervene-states must lie in [0, 100000] (0 = no protocol), got {states}")
+    if not 1 <= window <= MAX_STEPS:
+        raise ConfigError(f"--intervene-window must lie in [1, {MAX_STEPS}] (policy calls)")
+    if entropy_threshold is not None and not 0.0 <= entropy_threshold <= 1.0:
+        raise ConfigError(f"--intervene-entropy-threshold must lie in [0, 1], got {entropy_threshold:g}")
 
 
 @app.command()
@@ -624,21 +793,17 @@ def sweep(
         if workers < 1 or threads < 1 or episodes < 1 or intervene_states < 0:
             raise ConfigError("--workers, --threads and --episodes must be >= 1, --intervene-states >= 0")
         seed_list, with_steps = ints(seeds, "--seeds"), set(ints(trajectory_seeds, "--trajectory-seeds"))
+        if not seed_list:
+            raise ConfigError(f"--seeds is empty ('{seeds}'): give comma-separated training seeds, e.g. 0,1,2")
         for s in seed_list:
             check_seed(s, "--seeds")
         if episodes > MAX_EPISODES:
             raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
         if workers > 1024 or threads > 1024:  # a process pool starts its workers up front
             raise ConfigError("--workers and --threads must lie in [1, 1024]")
-        _parse_sets(set_)  # refuse a malformed item before any job starts
-        if intervene_depths is not None:
-            from protocols.intervene import parse_depths
-
-            parse_depths(intervene_depths, "depth")  # refuse bad depths before any training
-        from tasks.avoiding import MAX_STEPS
-
-        if not 1 <= intervene_window <= MAX_STEPS:
-            raise ConfigError(f"--intervene-window must lie in [1, {MAX_STEPS}] (policy calls)")
+        _check_sweep_configs(task, names, seed_list[0], preset, [*set_, f"train.threads={threads}"])
+        _check_sweep_protocol(task, intervene_states, intervene_window, intervene_depths,
+                              intervene_entropy_threshold)
         runs, results = _output_dir(runs, "--runs"), _output_dir(results, "--results")
         jobs = [SweepJob(task, m, s, runs, results, preset, tuple(set_), episodes, s in with_steps,
                          intervene_states if m in protocol else 0, intervene_window, intervene_depths,
@@ -666,10 +831,11 @@ def report(
     try:
         from slfm_cli.report import build_report
 
+        written = ("report.md", "*.png")  # the tables of a report folder are the report loader's to name
         if out is not None:
-            target = _output_dir(out, "--out")
+            target = _output_dir(out, "--out", written)
         elif dirs[0].is_dir():  # a missing folder is named by build_report
-            target = _output_dir(dirs[0], "report folder")
+            target = _output_dir(dirs[0], "report folder", written)
         else:
             target = dirs[0]
         text = build_report(dirs, target)

@@ -1,16 +1,24 @@
 """Sweeps over methods x seeds: every job runs the ordinary commands in subprocesses.
 
 A job is `slfm train --resume` (finishes an interrupted run, does nothing for a finished one),
-then `slfm deploy` and, optionally, `slfm intervene`, each skipped when its table already
-exists; so a sweep's tables are exactly those the single commands write, and rerunning a
-sweep resumes it. Jobs run on a local process pool by default, or as Ray tasks on the
-cluster `address` names (optional extra `slfm[ray]`).
+then `slfm deploy` and, optionally, `slfm intervene`, each skipped only when its table was made
+by exactly this step's inputs: after a step succeeds, `RESULTS/.sweep/TABLE.json` records the
+digest of its inputs (the step's command and the checkpoint's model file) and of the table it
+wrote; a step whose record, inputs or table differ (more epochs, other episodes or protocol
+settings, a table replaced since) is rerun and its table replaced. So a sweep's tables are
+exactly those the single commands write, and rerunning an unchanged sweep resumes it. Jobs run
+on a local process pool by default, or as Ray tasks on the cluster `address` names (optional
+extra `slfm[ray]`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import subprocess
 import sys
+import tempfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -76,16 +84,68 @@ class SweepJob:
         return out
 
 
+RECORDS = ".sweep"  # inside the results folder: what made each table
+
+
+def _file_digest(path: Path) -> str | None:
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def step_inputs(cmd: list[str], run_dir: Path) -> str:
+    """The digest of what a step's table depends on: its arguments (not the interpreter that runs
+    them) and the bytes of the checkpoint it reads."""
+    from .core.checkpoint import MODEL_FILE
+
+    key = {"args": cmd[len(_SLFM):], "checkpoint": _file_digest(run_dir / MODEL_FILE)}
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+def _record_path(table: Path) -> Path:
+    return table.parent / RECORDS / f"{table.name}.json"
+
+
+def is_current(table: Path, inputs: str) -> bool:
+    """Whether `table` exists and is the one a step of these inputs wrote."""
+    try:
+        record = json.loads(_record_path(table).read_text())
+    except (OSError, ValueError):
+        return False
+    made = _file_digest(table)
+    return isinstance(record, dict) and made is not None and record.get("inputs") == inputs \
+        and record.get("table_sha256") == made
+
+
+def _write_record(table: Path, inputs: str) -> None:
+    path = _record_path(table)
+    path.parent.mkdir(exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump({"inputs": inputs, "table_sha256": _file_digest(table)}, fh)
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
 def run_job(job: SweepJob) -> list[int]:
     """Exit codes of the job's commands (0 for a skipped one); stops at the first failure."""
     codes = []
     for cmd, table in job.steps():
-        if table is not None and table.exists():
+        inputs = step_inputs(cmd, job.run_dir) if table is not None else None
+        if table is not None and is_current(table, inputs):
             codes.append(0)
             continue
         codes.append(subprocess.run(cmd, check=False).returncode)
         if codes[-1] != 0:
             break
+        if table is not None and table.is_file():
+            _write_record(table, inputs)
     return codes
 
 

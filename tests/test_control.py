@@ -197,7 +197,7 @@ def test_cli_control_writes_one_row_per_target_and_fm_gets_the_free_row(runs, tm
     from slfm_cli.cli import app
 
     base = ["--out", str(tmp_path), "--targets", "012,123", "--slots", "1", "--fit-episodes", "0-1",
-            "--test-episodes", "10-11"]
+            "--test-episodes", "10-41"]  # the 32 held-out streams control asks for at least
     result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["slfm"]), *base])
     assert result.exit_code == 0, result.output
     table = pd.read_parquet(tmp_path / "avoiding_control-slfm-s0-slots1.parquet")

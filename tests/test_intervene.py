@@ -340,10 +340,12 @@ def test_parse_depths_rejects(text, decision, needle):
 def test_depth_rule_finds_prefixes_past_each_depth(cks, physics, tmp_path):
     """Every depth past the start gives decision calls after a real prefix, from the same free episodes."""
     depths = (-0.25, -0.2)
-    cfg = cfg_for(decision="depth", depths=depths, entropy_threshold=0.0, n_states=4, candidates=6)
+    cfg = cfg_for(decision="depth", depths=depths, n_states=4, candidates=6)  # the depth rule: no entropy test
     path, _ = intervene(cks["slfm"], cfg, tmp_path, "d", physics, progress=False)
     table = pd.read_parquet(path)
     assert set(table.decision_rule) == {"depth>=-0.25", "depth>=-0.2"}
+    # every row records its rule's definition: the depth rule's default threshold 0, no minimum prefix
+    assert (table.entropy_threshold == 0.0).all() and (table.min_prefix_calls == 0).all()
     for _, g in table.groupby("decision_depth"):
         assert (g.decision_step > 0).all() and g.state_id.nunique() == 4
     # a deeper rule never decides earlier in the same episode

@@ -160,7 +160,9 @@ def _store(tmp_path, drop=None, n=12, ends=(5, 12), nan=False):
         arrays["data/action"][3, 1] = np.nan
     for name, value in arrays.items():
         if name != drop:
-            root.create_array(name, shape=value.shape, dtype=value.dtype)[...] = value
+            # every chunk on disk, as in Diffusion Policy's store (zarr skips chunks equal to the fill value)
+            root.create_array(name, shape=value.shape, dtype=value.dtype,
+                              config={"write_empty_chunks": True})[...] = value
     return path
 
 

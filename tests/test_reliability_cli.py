@@ -70,7 +70,7 @@ def captured(monkeypatch):
 
     def fake_train(cfg, dataset, out, resume=False, progress=True):
         seen.update(cfg=cfg, dataset=dataset, out=out)
-        return SimpleNamespace(epochs=cfg.train.epochs, seconds=0.0)
+        return SimpleNamespace(epochs=cfg.train.epochs, trained=cfg.train.epochs, seconds=0.0)
 
     monkeypatch.setattr("slfm_cli.core.train.train", fake_train)
     return seen

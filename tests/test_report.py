@@ -126,7 +126,8 @@ def test_depth_rules_contrasts_split_and_figure(tmp_path):
         for method, kind, changed in (("slfm", "change_handle", True), ("slfm", "same_handle_new_noise", False),
                                       ("fm", "noise_resample", False)):
             t = pairs_table(kind, 12, changed, success=False).assign(method=method, decision_depth=depth,
-                                                                     decision_rule=f"depth>={depth:g}")
+                                                                     decision_rule=f"depth>={depth:g}",
+                                                                     entropy_threshold=0.0)  # the depth default
             parts.append(t)
     text = intervention_section(pd.concat(parts), tmp_path)
     assert text.index("decision rule `depth>=-0.2`") < text.index("decision rule `depth>=0.03`")
@@ -148,7 +149,8 @@ def test_settings_table_compares_each_setting_with_fm_of_its_base_preset_and_win
             if method == "fm" and preset != "cpu":
                 continue  # FM has one run per window; the SL-FM variant is compared with it
             parts.append(pairs_table(kind, 12, changed, success=True).assign(
-                method=method, decision_depth=0.03, decision_rule="depth>=0.03", window=window, preset=preset))
+                method=method, decision_depth=0.03, decision_rule="depth>=0.03", window=window, preset=preset,
+                entropy_threshold=0.0))
     text = intervention_section(pd.concat(parts), tmp_path)
     assert "preset `cpu`, window 10, decision rule `depth>=0.03`" in text
     rows = {(line.split("|")[2].strip(), line.split("|")[3].strip()): line for line in text.splitlines()

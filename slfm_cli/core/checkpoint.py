@@ -12,14 +12,21 @@ interrupted write: a committed set is moved into place (roll forward), a pending
 discarded (roll back). So whatever instant a write is killed at, `recover` leaves `OUT/` with
 either the previous or the new complete checkpoint; `train --resume` calls it first. Run
 folders without these staging folders (every folder written before them) read as they are.
+
+The three files name one run identity (`run_id`: a hash of the config and the instant the run
+was created, in the model's metadata, the train state and the log's metadata), so a file copied
+in from another run is refused by `load` and by `--resume` instead of being mixed in.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import re
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,7 +38,7 @@ from .config import RunConfig, from_dict
 from .data import Normalizer
 from .policy import FlowPolicy, build_policy
 from .provenance import stamp
-from .tables import write_table
+from .tables import TableError, read_table_meta, write_table
 
 MODEL_FILE = "model.safetensors"
 TRAIN_STATE_FILE = "train_state.pt"
@@ -45,6 +52,10 @@ _MOVE_ORDER = (TRAIN_STATE_FILE, LOG_FILE, MODEL_FILE)
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, truncated, corrupt or for another task."""
+
+
+class RunIdentityError(CheckpointError):
+    """A run folder whose train state or log belongs to another run than its model."""
 
 
 @dataclass
@@ -69,19 +80,49 @@ def model_path(path: Path) -> Path:
     return path / MODEL_FILE if path.is_dir() else path
 
 
+def new_run_id(cfg: RunConfig) -> str:
+    """The identity of a run created now: its config and the creation instant, hashed (no random draw)."""
+    created = f"{time.time_ns()}-{os.getpid()}"
+    return hashlib.sha256(json.dumps({"config": cfg.to_dict(), "created": created}, sort_keys=True).encode()
+                          ).hexdigest()[:32]
+
+
+@contextlib.contextmanager
+def run_lock(out_dir: Path):
+    """Hold an exclusive flock on the run folder itself while a run writes it.
+
+    A second run on the same folder is a one-line CheckpointError; the kernel drops the lock
+    when its process dies, so a killed run never blocks the next one.
+    """
+    import fcntl
+
+    fd = os.open(out_dir, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise CheckpointError(f"{out_dir} is in use by another slfm train; wait for it or choose another --out"
+                                  ) from None
+        yield
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
+
+
 def save(out_dir: Path, policy: FlowPolicy, cfg: RunConfig, obs_norm: Normalizer, act_norm: Normalizer,
          epoch: int, optimizer: torch.optim.Optimizer | None = None, extra: dict | None = None,
-         log: pd.DataFrame | None = None) -> Path:
+         log: pd.DataFrame | None = None, run_id: str | None = None) -> Path:
     """Write the model (and the optimizer state and the training log, when given) as one unit.
 
     A file of the three that this write does not include is removed with the commit, so the
-    folder never pairs the new weights with an older train state or log.
+    folder never pairs the new weights with an older train state or log. All three carry
+    `run_id` (a new identity when None).
     """
     from safetensors.torch import save_file
 
+    run_id = run_id or new_run_id(cfg)
     meta = {"config": cfg.to_dict(), "task": cfg.task, "method": cfg.method, "epoch": epoch,
             "obs_norm": _norm_to_json(obs_norm), "act_norm": _norm_to_json(act_norm),
-            "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, **stamp(), **(extra or {})}
+            "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, **stamp(), **(extra or {}), "run_id": run_id}
     tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
     out_dir.mkdir(parents=True, exist_ok=True)
     recover(out_dir)  # a write interrupted earlier is finished (or discarded) first
@@ -90,9 +131,10 @@ def save(out_dir: Path, policy: FlowPolicy, cfg: RunConfig, obs_norm: Normalizer
         pending.mkdir()
         save_file(tensors, str(pending / MODEL_FILE), metadata={"slfm": json.dumps(meta, sort_keys=True)})
         if optimizer is not None:
-            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch}, pending / TRAIN_STATE_FILE)
+            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch, "run_id": run_id},
+                       pending / TRAIN_STATE_FILE)
         if log is not None:
-            write_table(log, pending / LOG_FILE, "train_log", cfg.to_dict())
+            write_table(log, pending / LOG_FILE, "train_log", cfg.to_dict(), {"run_id": run_id})
         for name in _MOVE_ORDER:
             if (pending / name).exists():
                 _fsync(pending / name)
@@ -185,12 +227,46 @@ def _meta_problem(meta) -> str | None:
     for key in ("task", "method"):
         if not isinstance(meta[key], str):
             return f"{key} is {meta[key]!r}, not a string"
+    if not isinstance(meta.get("run_id", ""), str):
+        return f"run_id is {meta['run_id']!r}, not a string"
     for key, low, high in (("epoch", 0, 10**12), ("obs_dim", 1, MAX_DIM), ("act_dim", 1, MAX_DIM)):
         problem = _int_field(meta, key, low, high)
         if problem:
             return problem
     return (_norm_problem(meta["obs_norm"], "obs_norm", meta["obs_dim"])
             or _norm_problem(meta["act_norm"], "act_norm", meta["act_dim"]))
+
+
+def _wrong_file(file: Path) -> str | None:
+    """Why `file` is a run's other file, not its model (with what to pass instead), or None."""
+    if file.name in (TRAIN_STATE_FILE, LOG_FILE):
+        what = "training state" if file.name == TRAIN_STATE_FILE else "training log"
+        return (f"{file} is the run's {what}, not its model: pass the run folder {file.parent} "
+                f"or {file.parent / MODEL_FILE}")
+    return None
+
+
+def _identity_problem(run_dir: Path, run_id: str) -> str | None:
+    """Which file beside a model of identity run_id names another run, or None.
+
+    A file that names no run was written before run identities and reads as it is (its epochs are
+    still checked by `--resume`). A train state or log that cannot be read is left to `--resume`,
+    which refuses it with its own advice; deploying the model does not need either.
+    """
+    state_file, log_file = run_dir / TRAIN_STATE_FILE, run_dir / LOG_FILE
+    try:
+        state = load_train_state(run_dir) if state_file.is_file() else None
+    except CheckpointError:
+        state = None
+    if state is not None and state.get("run_id", run_id) != run_id:
+        return f"{state_file} belongs to another run than {run_dir / MODEL_FILE} (its run identity differs)"
+    try:
+        found = read_table_meta(log_file).get("run_id", run_id) if log_file.is_file() else run_id
+    except TableError:
+        found = run_id
+    if found != run_id:
+        return f"{log_file} belongs to another run than {run_dir / MODEL_FILE} (its run identity differs)"
+    return None
 
 
 def _shapes_problem(cfg: RunConfig, meta: dict, tensors: dict) -> str | None:
@@ -232,6 +308,9 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
         raise CheckpointError(f"checkpoint not found: {file}")
     if not file.is_file():
         raise CheckpointError(f"checkpoint {file} is not a regular file")
+    wrong = _wrong_file(file)
+    if wrong:
+        raise CheckpointError(wrong)
     try:
         from safetensors import safe_open
 
@@ -239,7 +318,9 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
             raw = (fh.metadata() or {}).get("slfm")
         tensors = load_file(str(file))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"checkpoint {file} is truncated or corrupt ({exc})") from None
+        sibling = file.parent / MODEL_FILE
+        hint = f"; did you mean {sibling}?" if file.name != MODEL_FILE and sibling.is_file() else ""
+        raise CheckpointError(f"checkpoint {file} is truncated or corrupt ({exc}){hint}") from None
     if raw is None:
         raise CheckpointError(f"{file} is not an slfm checkpoint (no slfm metadata)")
     try:
@@ -258,6 +339,10 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
                               f"differ from its config's {cfg.task}/{cfg.method})")
     if expect_task is not None and meta["task"] != expect_task:
         raise CheckpointError(f"checkpoint {file} was trained on task '{meta['task']}', not '{expect_task}'")
+    if "run_id" in meta and file.name == MODEL_FILE:  # checkpoints written before run identities read as they are
+        problem = _identity_problem(file.parent, meta["run_id"])
+        if problem:
+            raise RunIdentityError(problem)
     try:
         problem = _shapes_problem(cfg, meta, tensors)
     except (RuntimeError, ValueError, TypeError) as exc:
@@ -322,6 +407,8 @@ def _train_state_problem(state) -> str | None:
     epoch = state["epoch"]
     if isinstance(epoch, bool) or not isinstance(epoch, int) or epoch < 0:
         return f"epoch is {epoch!r}, not a non-negative integer"
+    if not isinstance(state.get("run_id", ""), str):
+        return f"run_id is {state['run_id']!r}, not a string"
     opt = state["optimizer"]
     if not isinstance(opt, dict) or not isinstance(opt.get("state"), dict) \
             or not isinstance(opt.get("param_groups"), list):

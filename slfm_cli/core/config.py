@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +42,22 @@ BOUNDS: dict[str, tuple[int, int]] = {
     "data.n_samples": (1, 10_000_000),
     "data.n_demos": (1, 100_000),
     "train.threads": (0, 1024),
+    "train.epochs": (1, 10_000_000),
+    "train.batch_size": (1, 10_000_000),
+    "train.checkpoint_every": (1, 10_000_000),
 }
+# Every float value (and fixed_means entry) lies in [-MAX_FLOAT, MAX_FLOAT]: far inside float32's
+# 3.4e38, so none overflows when it becomes a tensor, and above any scale, weight or radius that means
+# something. AdamW steps of more than MAX_LR are no training.
+MAX_FLOAT = 1e6
+MAX_LR = 1.0
+# Methods whose policy has the source-prior head (SLFMPolicy and its subclasses in policy.py)
+SOURCE_HEAD_METHODS = ("slfm", "slfm-nolift", "cpd", "z-field")
+# Training holds four float32 numbers per weight: the weight, its gradient and AdamW's two moments
+TRAIN_BYTES_PER_WEIGHT = 16
+# The share of physical memory a run's weights and optimizer state may take: the rest is for the
+# activations, the data and everything else on the machine
+TRAIN_MEMORY_FRACTION = 0.5
 
 
 class ConfigError(ValueError):
@@ -325,32 +341,77 @@ def build(
     return from_dict(d)
 
 
+def weight_count(cfg: RunConfig) -> int:
+    """A lower bound on the policy's weights, from the config alone: its width x width matrices (the
+    encoder's residual and output layers, the field's input and residual layers, the source-prior head's
+    input and residual layers). The data's dimensions only add terms linear in the width."""
+    m = cfg.model
+    squares = 2 * m.depth + 2 + (m.head_depth + 1 if cfg.method in SOURCE_HEAD_METHODS else 0)
+    return squares * m.width**2
+
+
+def physical_memory() -> int | None:
+    """This machine's physical memory in bytes, or None where the system does not say."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def check_training_memory(cfg: RunConfig) -> None:
+    """Refuse a config whose weights and optimizer state alone exceed TRAIN_MEMORY_FRACTION of physical
+    memory: it would fail in the allocator, after the data is loaded, with a traceback. Separate from
+    `validate`, as what fits depends on the machine that trains, not on the config."""
+    total = physical_memory()
+    if total is None:
+        return
+    need, limit = weight_count(cfg) * TRAIN_BYTES_PER_WEIGHT, int(total * TRAIN_MEMORY_FRACTION)
+    if need > limit:
+        m = cfg.model
+        raise ConfigError(f"model.width={m.width}, depth={m.depth}, head_depth={m.head_depth} need at least "
+                          f"{need / 2**30:.1f} GiB to train ({weight_count(cfg):.2g} weights x "
+                          f"{TRAIN_BYTES_PER_WEIGHT} bytes: weights, gradients, AdamW state), more than the "
+                          f"limit of {limit / 2**30:.1f} GiB ({TRAIN_MEMORY_FRACTION:.0%} of this machine's "
+                          f"{total / 2**30:.1f} GiB); make the model smaller")
+
+
 def _is_number(x) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
+def _is_bounded_number(x) -> bool:
+    return _is_number(x) and math.isfinite(x) and abs(x) <= MAX_FLOAT
+
+
 def _check_sizes_and_floats(cfg: RunConfig) -> None:
-    """Every float finite, every bounded integer size inside BOUNDS, fixed_means a numeric matrix."""
+    """Every float finite and within MAX_FLOAT, every bounded integer size inside BOUNDS, fixed_means a
+    numeric matrix."""
     for name in _SECTIONS:
         section = getattr(cfg, name)
         for f in dataclasses.fields(section):
             value = getattr(section, f.name)
             if isinstance(value, float) and not math.isfinite(value):
                 raise ConfigError(f"config key '{name}.{f.name}' must be finite, got {value!r}")
+            if isinstance(value, float) and abs(value) > MAX_FLOAT:
+                raise ConfigError(f"config key '{name}.{f.name}' must lie in [-{MAX_FLOAT:g}, {MAX_FLOAT:g}], "
+                                  f"got {value!r}")
     for key, (low, high) in BOUNDS.items():
         name, attr = key.split(".")
         value = getattr(getattr(cfg, name), attr)
         if not low <= value <= high:
             raise ConfigError(f"{key} must lie in [{low}, {high}], got {value!r}")
     means = cfg.model.fixed_means
-    if means and not (all(isinstance(row, tuple) and row and all(_is_number(x) and math.isfinite(x) for x in row)
-                          for row in means) and len({len(row) for row in means}) == 1):
-        raise ConfigError("model.fixed_means must be a list of equal-length lists of finite numbers")
+    if means and not (all(isinstance(row, tuple) and row and all(map(_is_bounded_number, row)) for row in means)
+                      and len({len(row) for row in means}) == 1):
+        raise ConfigError(f"model.fixed_means must be a list of equal-length lists of finite numbers in "
+                          f"[-{MAX_FLOAT:g}, {MAX_FLOAT:g}]")
 
 
 def validate(cfg: RunConfig) -> None:
     m, loss, data, train, env = cfg.model, cfg.loss, cfg.data, cfg.train, cfg.env
     check_seed(cfg.seed, "seed")
+    if not 0 < train.lr <= MAX_LR:  # before the generic float bound: this range is the one that means something
+        raise ConfigError(f"train.lr must lie in (0, {MAX_LR:g}], got {train.lr!r}")
     _check_sizes_and_floats(cfg)
     checks = [
         (env.backend in (*BACKENDS, "auto", "none", "gym-pusht"),
@@ -371,7 +432,6 @@ def validate(cfg: RunConfig) -> None:
         (data.obs_history >= 1 and data.action_chunk >= 1, "data.obs_history/action_chunk must be >= 1"),
         (1 <= data.execute_steps <= data.action_chunk, "data.execute_steps must lie in [1, action_chunk]"),
         (train.epochs >= 1 and train.batch_size >= 1, "train.epochs/batch_size must be >= 1"),
-        (train.lr > 0, "train.lr must be > 0"),
         (train.weight_decay >= 0, "train.weight_decay must be >= 0"),
         (train.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
         (data.n_samples >= 1 and data.n_demos >= 1, "data.n_samples and data.n_demos must be >= 1"),

@@ -14,7 +14,10 @@ import subprocess
 from importlib import metadata
 from pathlib import Path
 
-PACKAGES = ("slfm", "torch", "numpy", "mujoco", "pandas", "pyarrow")
+PACKAGES = ("slfm", "torch", "numpy", "mujoco", "dm-control", "gym-pusht", "pymunk", "pandas", "pyarrow")
+# The packages a benchmark number depends on (simulators and the network library), pinned exactly in
+# pyproject.toml; the report names the row whose tables were made with other versions of them.
+PINNED = ("torch", "mujoco", "dm-control", "gym-pusht", "pymunk")
 
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -45,6 +45,57 @@ def write_table(df: pd.DataFrame, path: Path, kind: str, config: dict | None = N
     return path
 
 
+def commit_tables(out_dir: Path, unit: str, tables: list[tuple[pd.DataFrame, str, str, dict | None, dict]],
+                  drop: tuple[str, ...] = ()) -> list[str]:
+    """Write the tables of one run (name, df, kind, config, extra) into out_dir as one unit, removing the
+    tables named in `drop` with them; returns the names of the dropped tables that existed.
+
+    As a checkpoint write: every table is written complete into `out_dir/.UNIT.pending/`, that folder
+    is renamed to `.UNIT.commit/` (the commit point), then the tables are moved into place and the
+    dropped ones removed. `recover_tables` (called first) rolls a committed unit of an earlier, killed
+    run forward and discards a pending one, so the folder never pairs a table of this run with one
+    of an older run of the same unit, and no temporary file of ours outlives the next run.
+    """
+    import shutil
+
+    recover_tables(out_dir, unit, [name for _, name, *_ in tables] + list(drop))
+    pending = out_dir / f".{unit}.pending"
+    try:
+        pending.mkdir()
+        for df, name, kind, config, extra in tables:
+            write_table(df, pending / name, kind, config, extra)
+        for name in drop:
+            (pending / f"{name}.absent").touch()
+    except BaseException:
+        shutil.rmtree(pending, ignore_errors=True)
+        raise
+    dropped = [name for name in drop if (out_dir / name).exists() or (out_dir / name).is_symlink()]
+    os.replace(pending, out_dir / f".{unit}.commit")
+    recover_tables(out_dir, unit, [])
+    return dropped
+
+
+def recover_tables(out_dir: Path, unit: str, names: list[str]) -> None:
+    """Finish a `commit_tables` of `unit` that was killed (roll a committed one forward, drop a pending
+    one) and remove the temporary siblings an interrupted `write_table` of `names` left."""
+    import glob
+    import shutil
+
+    commit = out_dir / f".{unit}.commit"
+    if commit.is_dir():
+        for entry in sorted(commit.iterdir()):
+            if entry.name.endswith(".absent"):
+                (out_dir / entry.name.removesuffix(".absent")).unlink(missing_ok=True)
+                entry.unlink()
+            elif not entry.name.startswith("."):
+                os.replace(entry, out_dir / entry.name)
+        shutil.rmtree(commit)
+    shutil.rmtree(out_dir / f".{unit}.pending", ignore_errors=True)
+    for name in names:
+        for tmp in glob.glob(os.path.join(glob.escape(str(out_dir)), f".{glob.escape(name)}.*.tmp")):
+            Path(tmp).unlink(missing_ok=True)
+
+
 def read_table(path: Path) -> tuple[pd.DataFrame, dict]:
     try:
         table = pq.read_table(path)
@@ -54,6 +105,18 @@ def read_table(path: Path) -> tuple[pd.DataFrame, dict]:
     if raw is None:
         raise TableError(f"{path} is not an slfm result table (no slfm metadata)")
     return table.to_pandas(), json.loads(raw)
+
+
+def read_table_meta(path: Path) -> dict:
+    """The slfm metadata of a table, read from its schema only (no rows)."""
+    try:
+        raw = (pq.read_schema(path).metadata or {}).get(META_KEY)
+        meta = json.loads(raw) if raw is not None else None
+    except (OSError, pa.ArrowInvalid, ValueError) as exc:
+        raise TableError(f"cannot read result table {path}: {exc}") from None
+    if not isinstance(meta, dict):
+        raise TableError(f"{path} is not an slfm result table (no slfm metadata)")
+    return meta
 
 
 def table_kind(path: Path) -> str | None:

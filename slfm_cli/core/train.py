@@ -27,9 +27,10 @@ class TrainingError(RuntimeError):
 @dataclass
 class TrainResult:
     out_dir: Path
-    epochs: int
+    epochs: int  # the epoch the run folder's checkpoint ends at
     seconds: float
     final: dict[str, float]
+    trained: int = 0  # epochs this call trained (0: a resumed run that was already finished)
 
 
 def step_draws(cfg: RunConfig, step: int, batch: int, n_handles: int, act_dim: int) -> TrainDraws:
@@ -68,10 +69,25 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     policy.fit_source(act, cfg.seed)
     policy.to(device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    start_epoch, log_rows = 0, []
-    if resume:
-        start_epoch, log_rows = _resume_state(cfg, out_dir, policy, optimizer)
-    n = len(data)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # one run writes a folder at a time: a second one would interleave its checkpoints with ours
+    with checkpoint.run_lock(out_dir):
+        if resume:
+            start_epoch, log_rows, run_id = _resume_state(cfg, out_dir, policy, optimizer)
+        elif (out_dir / checkpoint.MODEL_FILE).exists():
+            raise TrainingError(f"{out_dir} already holds a checkpoint; pass --resume to continue it or choose "
+                                f"another --out")
+        else:
+            start_epoch, log_rows, run_id = 0, [], checkpoint.new_run_id(cfg)
+        return _train_epochs(cfg, policy, optimizer, obs, act, labels, obs_norm, act_norm, out_dir, device,
+                             start_epoch, log_rows, run_id, progress)
+
+
+def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm, act_norm, out_dir: Path, device,
+                  start_epoch: int, log_rows: list[dict], run_id: str, progress: bool) -> TrainResult:
+    tc = cfg.train
+    n = len(obs)
     batch = min(tc.batch_size, n)
     steps_per_epoch = math.ceil(n / batch)
     t0 = time.perf_counter()
@@ -107,17 +123,21 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
                 policy.cpu()
                 # weights, optimizer state and log are written as one unit (see checkpoint.save)
                 checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer,
-                                log=pd.DataFrame(log_rows))
+                                log=pd.DataFrame(log_rows), run_id=run_id)
                 policy.to(device)
-    return TrainResult(out_dir=out_dir, epochs=tc.epochs, seconds=time.perf_counter() - t0, final=parts_mean)
+    return TrainResult(out_dir=out_dir, epochs=max(tc.epochs, start_epoch), seconds=time.perf_counter() - t0,
+                       final=parts_mean, trained=max(tc.epochs - start_epoch, 0))
 
 
-def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int, list[dict]]:
-    """Load the checkpoint in out_dir into policy and optimizer; the epoch it ends and its log rows.
+def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int, list[dict], str]:
+    """Load the checkpoint in out_dir into policy and optimizer; the epoch it ends, its log rows
+    and its run identity.
 
-    A folder without a checkpoint starts fresh (epoch 0). A folder with weights but no usable
-    train state, or whose log does not cover the checkpoint's epochs, is refused: continuing it
-    could not reproduce an uninterrupted run, and retraining would overwrite a finished model.
+    A folder without a checkpoint starts fresh (epoch 0, a new identity). A folder with weights
+    but no usable train state, whose log does not cover the checkpoint's epochs, whose files
+    name different runs, or that already holds more epochs than asked for, is refused:
+    continuing it could not reproduce an uninterrupted run, and retraining would overwrite a
+    finished model.
     """
     out_dir = Path(out_dir)
     if out_dir.is_dir():
@@ -137,17 +157,24 @@ def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int
         if model.exists() or model.is_symlink():
             raise TrainingError(f"--resume: {out_dir} holds {checkpoint.MODEL_FILE} but no "
                                 f"{checkpoint.TRAIN_STATE_FILE}, so the run cannot be continued; {fix}")
-        return 0, []  # nothing to continue: a fresh run
+        return 0, [], checkpoint.new_run_id(cfg)  # nothing to continue: a fresh run
     if not model.exists():
         raise TrainingError(f"--resume: {out_dir} holds {state_file.name} but no {checkpoint.MODEL_FILE}; "
                             f"delete {state_file} to train this run from scratch")
-    ck = checkpoint.load(out_dir, expect_task=cfg.task)
+    try:
+        ck = checkpoint.load(out_dir, expect_task=cfg.task)
+    except checkpoint.RunIdentityError as exc:  # a train state or log copied in from another run
+        raise TrainingError(f"--resume: {exc}, so the run cannot be continued; {fix}") from None
     if replace(ck.cfg, train=cfg.train) != cfg or ck.cfg.train.batch_size != cfg.train.batch_size:
         raise TrainingError(f"--resume: the checkpoint in {out_dir} was made with a different config")
     start_epoch = int(state["epoch"])
     if start_epoch != ck.epoch:
         raise TrainingError(f"--resume: {out_dir} holds weights of epoch {ck.epoch} but optimizer "
                             f"state of epoch {start_epoch}")
+    if start_epoch > cfg.train.epochs:
+        raise TrainingError(f"--resume: {out_dir} already holds {start_epoch} epochs, more than the "
+                            f"{cfg.train.epochs} asked for; nothing trained (a run is never cut back): ask for "
+                            f"--epochs {start_epoch} or more, or choose another --out")
     policy.load_state_dict(ck.policy.state_dict())
     try:
         optimizer.load_state_dict(state["optimizer"])
@@ -166,7 +193,7 @@ def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int
         if epochs != list(range(1, start_epoch + 1)):
             raise TrainingError(f"--resume: {log_file} does not hold the log of epochs 1-{start_epoch} of the "
                                 f"checkpoint (its write was interrupted), so the log cannot be continued; {fix}")
-    return start_epoch, log_rows
+    return start_epoch, log_rows, ck.meta.get("run_id") or checkpoint.new_run_id(cfg)
 
 
 def _progress(enabled: bool):

@@ -15,8 +15,9 @@ from .common import GROUP
 from .control import control_section
 from .crossing import crossing_section
 from .loading import collect
-from .mi import mi_section
+from .mi import mi_section, mi_table
 from .protocol import intervention_section
+from .provenance import provenance_section
 from .pusht import pusht_intervention_section, pusht_section
 from .sources import sources_section
 
@@ -26,11 +27,13 @@ __all__ = ["build_report", "collect"]
 def build_report(dirs: list[Path], out: Path) -> str:
     tables = collect(dirs)
     sections = ["# slfm report"]
+    derived: dict = {}  # tables computed here that later sections read too
     if "crossing_samples" in tables:
         sections.append(crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out))
     if "avoiding_episodes" in tables:
         sections.append(avoiding_section(tables["avoiding_episodes"], tables.get("avoiding_steps"), out))
-        sections.append(mi_section(tables["avoiding_episodes"], out))
+        derived["mi"] = mi_table(tables["avoiding_episodes"])
+        sections.append(mi_section(derived["mi"], out))
     if "avoiding_interventions" in tables:
         sections.append(intervention_section(tables["avoiding_interventions"], out))
     if "avoiding_sources" in tables:
@@ -44,6 +47,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
         sections.append(sources_section(tables["pusht_sources"], None, ["recipe"], "PushT"))
     if "avoiding_control" in tables:
         sections.append(control_section(tables["avoiding_control"], out))
+    sections.append(provenance_section(tables))
     text = "\n\n".join(s for s in sections if s).strip() + "\n"
     target = out / "report.md"
     tmp = atomic_path(target)

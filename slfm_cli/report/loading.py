@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
@@ -10,20 +13,96 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..core.config import preset_of
+from ..core.provenance import PINNED
 from ..core.tables import META_KEY, TableError, read_table
+
+# The kinds slfm writes as `KIND-METHOD-sSEED*.parquet` (deploy, sources, replay, control, intervene):
+# a file so named is ours, so losing its metadata or kind is refused, not skipped.
+SLFM_KINDS = ("crossing_samples", "crossing_paths", "crossing_sources", "avoiding_episodes", "avoiding_steps",
+              "avoiding_sources", "avoiding_control", "avoiding_interventions", "pusht_episodes", "pusht_steps",
+              "pusht_sources", "pusht_interventions", "replay_steps", "replay_episodes")
+_SLFM_NAME = re.compile(rf"({'|'.join(SLFM_KINDS)})-.+-s\d+(-.*)?\.parquet")
+
+STR, INT, BOOL, FLOAT, ANY = "string", "integer", "bool", "float", "present"
+FLOAT_NA = "float (NaN where not measured)"
+_SOURCES = {"method": STR, "seed": INT, "state": INT, "handle_a": INT, "handle_b": INT, "pi_entropy": FLOAT,
+            "sigma_a": FLOAT, "sigma_b": FLOAT, "mean_gap": FLOAT, "handle_shift_rms": FLOAT,
+            "noise_shift_rms": FLOAT, "lift_gap": FLOAT}
+# The columns the report reads from each table and the dtype each must have (checked, never cast;
+# no missing values unless ANY); a table of one of these kinds without them, or without rows, is
+# not a run's output and is refused by name.
+SCHEMA = {
+    "avoiding_episodes": {"method": STR, "seed": INT, "episode": INT, "success": BOOL, "collision": BOOL,
+                          "steps": INT, "route": STR},
+    "avoiding_steps": {"method": STR, "seed": INT, "episode": INT, "step": INT, "x": FLOAT, "y": FLOAT},
+    "avoiding_interventions": {"method": STR, "seed": INT, "state_id": INT, "intervention": STR, "handle_a": INT,
+                               "handle_b": INT, "route_a": STR, "route_b": STR, "success_a": BOOL,
+                               "success_b": BOOL, "future_sep_m": FLOAT},
+    "avoiding_sources": _SOURCES,
+    "avoiding_control": {"method": STR, "seed": INT, "target": STR, "search": STR, "slots": INT, "every": INT,
+                         "fit_success": FLOAT_NA, "test_success": FLOAT_NA, "free_success": FLOAT_NA},
+    "crossing_samples": {"method": STR, "seed": INT, "kind": STR, "handle": INT, "a_x": FLOAT, "a_y": FLOAT},
+    "crossing_paths": {"method": STR, "seed": INT, "kind": STR, "handle": INT, "sample": INT, "step": INT,
+                       "x": FLOAT, "y": FLOAT},
+    "pusht_episodes": {"method": STR, "seed": INT, "episode": INT, "reset_seed": INT, "max_coverage": FLOAT,
+                       "success": BOOL, "steps": INT},
+    "pusht_interventions": {"method": STR, "seed": INT, "state_id": INT, "decision_rule": STR,
+                            "decision_step": INT, "decision_state": STR, "intervention": STR, "handle_a": INT,
+                            "handle_b": INT, "side_a": STR, "side_b": STR, "strategy_changed": BOOL,
+                            "future_sep_px": FLOAT, "block_sep_px": FLOAT, "agent_path": ANY, "block_path": ANY},
+    "pusht_sources": _SOURCES,
+}
+REQUIRED_COLUMNS = {kind: tuple(columns) for kind, columns in SCHEMA.items()}
+
+# The columns that name one row of a run (for interventions: one pair); with the labels below, a key
+# that occurs twice is one row counted twice (a copied, linked or duplicated table) and is refused.
+ROW_KEYS = {
+    "avoiding_episodes": ("method", "seed", "eval_seed", "episode"),
+    "avoiding_steps": ("method", "seed", "eval_seed", "episode", "step"),
+    "avoiding_interventions": ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"),
+    "avoiding_sources": ("method", "seed", "state", "handle_a", "handle_b"),
+    "avoiding_control": ("method", "seed", "search", "slots", "every", "target"),
+    "crossing_samples": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample"),
+    "crossing_paths": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample", "step"),
+    "pusht_episodes": ("method", "seed", "eval_seed", "episode"),
+    "pusht_interventions": ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"),
+    "pusht_sources": ("method", "seed", "state", "handle_a", "handle_b"),
+}
+# The columns `collect` labels rows with: a report row never mixes their values.
+LABELS = ("backend", "l3_radius", "preset", "execute_steps", "window", "recipe")
+# A per-step table belongs to the deployment that wrote the episodes table of its tag.
+STEPS_OF = {"avoiding_steps": "avoiding_episodes", "pusht_steps": "pusht_episodes"}
+# What `deploy` stamps identically on the episodes and steps tables of one deployment.
+RUN_IDENTITY = ("deployment", "checkpoint", "config", "eval_seed", "backend", "l3_radius", "first_seed", "timing")
+
+
+@dataclass
+class _Table:
+    path: Path
+    kind: str
+    df: pd.DataFrame
+    meta: dict
+    keys: pd.DataFrame  # ROW_KEYS (plus labels) of every row; eval_seed from the metadata where no column
 
 
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
     """All slfm tables under `dirs`, concatenated by kind.
 
-    Training logs and readable Parquet files without slfm metadata are skipped; a `*.parquet`
-    entry that cannot be read (truncated, a dangling link, a folder, corrupt metadata) is a
-    TableError naming it, so a report never silently covers fewer runs than the folders hold.
+    Training logs and readable Parquet files that are neither named nor stamped as slfm tables are
+    skipped; a `*.parquet` entry that cannot be read (truncated, a dangling link, a folder, corrupt
+    metadata), a table whose columns lack the report's dtypes, a row two tables (or one table twice)
+    hold, a per-step table of another deployment than its episodes, and tables of one report row
+    trained with different settings are each a TableError naming the file(s), so a report never
+    silently covers fewer or more runs than the folders hold. A folder named twice is read once.
     """
-    found: dict[str, list[pd.DataFrame]] = {}
+    found: dict[str, list[_Table]] = {}
+    seen: set[Path] = set()
     for d in dirs:
         if not d.exists():
             raise TableError(f"report: folder not found: {d}")
+        if d.resolve() in seen:  # the same files again: reading them twice would count every row twice
+            continue
+        seen.add(d.resolve())
         for path in sorted(d.glob("*.parquet")):
             kind = _kind_or_fail(path)
             if kind is None or kind == "train_log":
@@ -39,35 +118,159 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
                 df = _label_avoiding_rows(df, meta, path)
             elif kind.startswith("pusht_"):
                 df = _label_pusht_rows(df, meta, path)
-            found.setdefault(kind, []).append(df)
+            df = _provenance_labels(df, meta)
+            found.setdefault(kind, []).append(_Table(path, kind, df, meta, _row_keys(kind, df, meta)))
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
-    return {k: pd.concat(v, ignore_index=True) for k, v in found.items()}
-
-
-# The columns the report reads from each primary table; a table of one of these kinds without
-# them, or without rows, is not a run's output and is refused by name.
-REQUIRED_COLUMNS = {
-    "avoiding_episodes": ("method", "seed", "episode", "success", "collision", "steps", "route"),
-    "avoiding_interventions": ("method", "seed", "state_id", "intervention", "handle_a", "handle_b", "route_a",
-                               "route_b", "success_a", "success_b", "future_sep_m"),
-    "crossing_samples": ("method", "seed", "kind", "handle", "a_x", "a_y"),
-    "pusht_episodes": ("method", "seed", "episode", "reset_seed", "max_coverage", "success", "steps"),
-    "pusht_interventions": ("method", "seed", "state_id", "decision_rule", "decision_step", "decision_state",
-                            "intervention", "handle_a", "handle_b", "side_a", "side_b", "strategy_changed",
-                            "future_sep_px", "block_sep_px", "agent_path", "block_path"),
-}
+    for kind, tables in found.items():
+        _check_unique(kind, tables)
+        _check_one_setting_per_row(kind, tables)
+        if kind in STEPS_OF:
+            _check_same_deployment(tables, found.get(STEPS_OF[kind], []))
+    return {k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}
 
 
 def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
-    required = REQUIRED_COLUMNS.get(kind)
-    if required is None:
+    schema = SCHEMA.get(kind)
+    if schema is None:
         return
-    missing = [c for c in required if c not in df.columns]
+    missing = [c for c in schema if c not in df.columns]
     if missing:
         raise TableError(f"report: {path} is a {kind} table without the column(s) {', '.join(missing)}")
     if len(df) == 0:
         raise TableError(f"report: {path} is a {kind} table with no rows")
+    for column, dtype in schema.items():
+        if dtype == ANY:
+            continue
+        values = df[column]
+        if not _has_dtype(values, dtype):
+            raise TableError(f"report: {path} is a {kind} table whose column {column} is {values.dtype}, "
+                             f"not {dtype.split()[0]}")
+        if dtype != FLOAT_NA and values.isna().any():
+            raise TableError(f"report: {path} is a {kind} table with missing values in column {column} "
+                             f"(row {int(values.isna().to_numpy().argmax())})")
+
+
+def _has_dtype(values: pd.Series, dtype: str) -> bool:
+    types = pd.api.types
+    if dtype == BOOL:
+        return types.is_bool_dtype(values.dtype)
+    if dtype == INT:
+        return types.is_integer_dtype(values.dtype) and not types.is_bool_dtype(values.dtype)
+    if dtype in (FLOAT, FLOAT_NA):
+        return types.is_float_dtype(values.dtype)
+    if isinstance(values.dtype, pd.StringDtype):
+        return True
+    return values.dtype == object and types.infer_dtype(values, skipna=True) in ("string", "empty")
+
+
+def _row_keys(kind: str, df: pd.DataFrame, meta: dict) -> pd.DataFrame:
+    columns = [c for c in LABELS if c in df.columns] + list(ROW_KEYS.get(kind, ()))
+    # a table made before a key column existed: one value for all its rows (eval_seed from its metadata)
+    return pd.DataFrame({c: df[c].to_numpy() if c in df.columns else [meta.get(c) if c == "eval_seed" else None]
+                         * len(df) for c in columns})
+
+
+def _describe(row: pd.Series) -> str:
+    return ", ".join(f"{k}={v}" for k, v in row.items() if not pd.isna(v))
+
+
+def _check_unique(kind: str, tables: list[_Table]) -> None:
+    """No row key twice, within one table or across two."""
+    if kind not in ROW_KEYS:
+        return
+    for t in tables:
+        twice = t.keys.duplicated()
+        if twice.any():
+            raise TableError(f"report: {t.path} holds the {kind} row ({_describe(t.keys[twice].iloc[0])}) more "
+                             "than once")
+    by_columns: dict[tuple, list[int]] = {}
+    for i, t in enumerate(tables):
+        by_columns.setdefault(tuple(t.keys.columns), []).append(i)
+    for members in by_columns.values():
+        if len(members) < 2:
+            continue
+        keys = pd.concat([tables[i].keys.assign(_table=i) for i in members], ignore_index=True)
+        columns = list(tables[members[0]].keys.columns)
+        twice = keys.duplicated(columns, keep=False)
+        if not twice.any():
+            continue
+        twice = keys[twice]
+        first = twice.iloc[0]
+        a, b = (tables[i].path for i in twice.groupby(columns, sort=False, dropna=False)._table.unique().iloc[0][:2])
+        raise TableError(f"report: {a} and {b} hold the same {kind} row ({_describe(first[columns])}): one run "
+                         "counted twice (a copied or linked table?); remove one")
+
+
+def _training_setting(config) -> dict:
+    """A stored config without what does not change the trained policy (seed aside, device and threads)."""
+    setting = json.loads(json.dumps(config or {}))
+    if isinstance(setting, dict):
+        setting.pop("seed", None)
+        if isinstance(setting.get("train"), dict):
+            for key in ("device", "threads"):
+                setting["train"].pop(key, None)
+    return setting
+
+
+def _flat(value, prefix: str = "") -> dict:
+    if isinstance(value, dict) and value:
+        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}{key}.").items()}
+    return {prefix.rstrip("."): json.dumps(value, sort_keys=True)}
+
+
+def _check_one_setting_per_row(kind: str, tables: list[_Table]) -> None:
+    """Tables whose rows share a report row (same labels and method) were trained with one setting."""
+    first: dict[tuple, tuple[_Table, dict]] = {}
+    for t in tables:
+        setting = _training_setting(t.meta.get("config"))
+        labels = [c for c in (*LABELS, "method") if c in t.df.columns]
+        for row in t.df[labels].drop_duplicates().itertuples(index=False):
+            group = tuple(zip(labels, map(str, row), strict=True))
+            other = first.setdefault(group, (t, setting))
+            if other[1] != setting:
+                a, b = _flat(other[1]), _flat(setting)
+                changed = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+                raise TableError(f"report: {other[0].path} and {t.path} are {kind} tables of one report row "
+                                 f"({', '.join(f'{k}={v}' for k, v in group)}) trained with different settings "
+                                 f"({', '.join(changed[:4])}{', ...' if len(changed) > 4 else ''}); report them "
+                                 "apart")
+
+
+def _episode_sets(t: _Table, run: list[str]) -> dict[tuple, set]:
+    """The episodes of each run (labels, method, seed, eval seed) a table holds."""
+    keys = t.keys[[*run, "episode"]].drop_duplicates()
+    return {tuple(map(str, k)): set(episodes) for k, episodes in keys.groupby(run, sort=False, dropna=False).episode}
+
+
+def _check_same_deployment(steps_tables: list[_Table], episode_tables: list[_Table]) -> None:
+    """Every per-step table pairs with the episodes table its deployment wrote beside it."""
+    cache: dict[tuple, dict[tuple, set]] = {}
+    for s in steps_tables:
+        if "episode" not in s.keys.columns:
+            continue
+        run = [c for c in s.keys.columns if c in LABELS] + ["method", "seed", "eval_seed"]
+        theirs = []
+        for i, e in enumerate(episode_tables):
+            if set(run) <= set(e.keys.columns):
+                if (i, *run) not in cache:
+                    cache[(i, *run)] = _episode_sets(e, run)
+                theirs.append((e, cache[(i, *run)]))
+        for key, episodes in _episode_sets(s, run).items():
+            reason = "no episodes table of its run is among the folders"
+            for e, sets in theirs:
+                if key not in sets:
+                    continue
+                differs = [k for k in RUN_IDENTITY if s.meta.get(k) != e.meta.get(k)]
+                if differs:
+                    reason = f"{e.path} comes from another deployment (its {', '.join(differs)} differ)"
+                elif not episodes <= sets[key]:
+                    reason = f"{e.path} comes from another deployment (the episode sets differ)"
+                else:
+                    break
+            else:
+                raise TableError(f"report: {s.path} holds the per-step rows of ({_describe(pd.Series(key, run))}) "
+                                 f"but {reason}; redeploy, or remove the stale table")
 
 
 def _first_line(exc: Exception) -> str:
@@ -76,7 +279,11 @@ def _first_line(exc: Exception) -> str:
 
 
 def _kind_or_fail(path: Path) -> str | None:
-    """The slfm kind of the Parquet file at path, None for a readable Parquet file that is not ours."""
+    """The slfm kind of the Parquet file at path, None for a readable Parquet file that is not ours.
+
+    A file named as one of ours (`KIND-METHOD-sSEED*.parquet`) must carry slfm metadata of that kind:
+    one rewritten without it, or stamped as another kind, would otherwise vanish from the report.
+    """
     if not path.is_file():
         what = ("a dangling link" if path.is_symlink() and not path.exists()
                 else "a folder" if path.is_dir() else "not a regular file")
@@ -85,7 +292,11 @@ def _kind_or_fail(path: Path) -> str | None:
         raw = (pq.read_schema(path).metadata or {}).get(META_KEY)
     except (OSError, pa.ArrowException) as exc:
         raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
+    named = _SLFM_NAME.fullmatch(path.name)
     if raw is None:
+        if named:
+            raise TableError(f"report: {path} is named as an slfm {named.group(1)} table but carries no slfm "
+                             "metadata (rewritten outside slfm?); redeploy it or rename it")
         return None
     try:
         meta = json.loads(raw)
@@ -94,7 +305,22 @@ def _kind_or_fail(path: Path) -> str | None:
         raise TableError(f"report: {path} has corrupt slfm metadata") from None
     if not isinstance(kind, str):
         raise TableError(f"report: {path} has corrupt slfm metadata (kind {kind!r})")
+    if named and kind != named.group(1):
+        raise TableError(f"report: {path} is named as an slfm {named.group(1)} table but its metadata says "
+                         f"{kind!r}")
     return kind
+
+
+def _preset(config: dict, task_defaults: dict, ignore: tuple[str, ...] = ()) -> str:
+    """preset_of, with a 'custom' config told apart by a digest of the values preset_of compares,
+    so two different custom configs never share a report row."""
+    preset = preset_of(config, task_defaults, ignore)
+    if preset != "custom" or not config:
+        return preset
+    skipped = ("device", "threads", *ignore)
+    values = {s: {k: v for k, v in (config.get(s) or {}).items() if k not in skipped}
+              for s in ("model", "loss", "train")}
+    return f"custom {hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:8]}"
 
 
 def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
@@ -111,7 +337,7 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
         raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
     try:
         execute_steps = int(config.get("data", {}).get("execute_steps", 1))
-        preset = preset_of(config, AvoidingTask().defaults())
+        preset = _preset(config, AvoidingTask().defaults())
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
     df = df.copy()
@@ -124,8 +350,22 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
     protocol = meta.get("intervene")
     if isinstance(protocol, dict):  # the protocol's window: tables of different windows never share a row
         df["window"] = int(protocol.get("window", 5))
+        # the rule's definition, for tables made before their rows recorded it (0.5 was then every rule's default)
+        for column, default in (("entropy_threshold", 0.5), ("min_prefix_calls", 0)):
+            if column not in df.columns:
+                df[column] = protocol.get(column, default)
     return df
 
+
+def _provenance_labels(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
+    """The pinned packages' versions and the machine a table was made with, so the report can name the rows
+    that pool tables made apart."""
+    versions = meta.get("versions") if isinstance(meta.get("versions"), dict) else {}
+    machine = meta.get("machine") if isinstance(meta.get("machine"), dict) else {}
+    made_with = ", ".join(f"{name} {versions[name]}" for name in PINNED if name in versions) or "unrecorded"
+    where = (f"{machine.get('cpu', '?')} ({machine.get('torch_cpu_capability', '?')})" if machine
+             else "unrecorded machine")
+    return df.assign(made_with=made_with, machine=where)
 
 
 def recipe_of(config: dict) -> str:
@@ -133,7 +373,7 @@ def recipe_of(config: dict) -> str:
     count (named changes beside it, or 'custom'; see preset_of), and the epochs it trained for."""
     from tasks.pusht_task import PushTTask
 
-    preset = preset_of(config, PushTTask().defaults(), ignore=("epochs",))
+    preset = _preset(config, PushTTask().defaults(), ignore=("epochs",))
     return f"{preset}, {int(config.get('train', {}).get('epochs', 0))} epochs"
 
 

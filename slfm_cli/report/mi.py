@@ -79,8 +79,11 @@ def seed_curves(g: pd.DataFrame, execute_steps: int, purpose: str) -> dict[str, 
 
 
 def mi_table(episodes: pd.DataFrame) -> pd.DataFrame:
-    """One row per (backend, preset, method, step, target): MI averaged over seeds, 95% interval, null band."""
+    """One row per (backend, preset, method, step, target): MI averaged over seeds, 95% interval, null band;
+    no rows for tables that do not record the handles per call."""
     rows = []
+    if "execute_steps" not in episodes.columns or "handles" not in episodes.columns:
+        return pd.DataFrame(rows)
     keys = ["backend", "l3_radius", "preset", "method"]
     for key, block in episodes.groupby(keys):
         if block.handles.map(lambda h: int(np.max(h, initial=0))).max() == 0:
@@ -104,10 +107,8 @@ def mi_table(episodes: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def mi_section(episodes: pd.DataFrame, out: Path) -> str:
-    if "execute_steps" not in episodes.columns or "handles" not in episodes.columns:
-        return ""
-    table = mi_table(episodes)
+def mi_section(table: pd.DataFrame, out: Path) -> str:
+    """The MI table's section (its numbers in a CSV beside it) and figure; empty without handle rows."""
     if table.empty:
         return ""
     csv = out / "handle_route_mi.csv"

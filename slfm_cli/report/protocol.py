@@ -26,13 +26,23 @@ PAPER_INTERVENTION = {
     ("slfm", "change_handle"): (0.287, 0.911, 0.639, 0.578),
 }
 CHANGED = {"slfm": "change_handle", "fm": "noise_resample", "z-field": "change_z"}
+NO_PRIOR_KINDS = ("noise_resample", "same_noise")  # a method without a handle prior: no entropy test
+# A rule's definition beyond its label: rows that differ in it never share a row or a contrast.
+DEFINITION = ["entropy_threshold", "min_prefix_calls"]
+# Two sides of a contrast must have decided at comparable states: medians of the decision step within
+# this many env steps (one policy call executes a few), open shares of each route digit within this.
+DECISION_STEP_TOLERANCE = 5
+OPEN_SHARE_TOLERANCE = 0.10
 
 
 def prepare(pairs: pd.DataFrame) -> pd.DataFrame:
     df = pairs.copy()
-    for column, default in (("decision_rule", "band"), ("decision_depth", np.nan), ("window", 5)):
-        if column not in df.columns:  # tables made before decision rules were named
+    for column, default in (("decision_rule", "band"), ("decision_depth", np.nan), ("window", 5),
+                            ("entropy_threshold", 0.5), ("min_prefix_calls", 0)):
+        if column not in df.columns:  # tables made before decision rules (and their definitions) were named
             df[column] = default
+    df["entropy_threshold"] = df.entropy_threshold.where(~df.intervention.isin(NO_PRIOR_KINDS), 0.0).astype(float)
+    df["min_prefix_calls"] = df.min_prefix_calls.astype(int)
     df["route_changed"] = (df.route_a != df.route_b).astype(float)
     df["both_success"] = (df.success_a & df.success_b).astype(float)
     df["both_success_route_change"] = df.both_success * df.route_changed
@@ -55,11 +65,49 @@ def _rank(item):
             KIND_ORDER.index(kind) if kind in KIND_ORDER else 9)
 
 
-def _open_digits(g: pd.DataFrame) -> str:
+def _open_shares(g: pd.DataFrame) -> np.ndarray | None:
+    """Share of decision states whose L1, L2, L3 digit was still open; None when not recorded."""
     states = g.drop_duplicates("cluster")
     if "route_at_decision" not in states.columns or states.route_at_decision.isna().all():
-        return "—"
-    return "/".join(f"{(states.route_at_decision.str[i] == '-').mean():.2f}" for i in range(3))
+        return None
+    return np.array([(states.route_at_decision.str[i] == "-").mean() for i in range(3)])
+
+
+def _open_digits(g: pd.DataFrame) -> str:
+    shares = _open_shares(g)
+    return "—" if shares is None else "/".join(f"{v:.2f}" for v in shares)
+
+
+def _definition(g: pd.DataFrame) -> str:
+    """'H>=0.5 ln K' (with ', call>=N' when a minimum prefix is set): the rule's definition of these rows."""
+    parts = []
+    for (threshold, min_calls), _ in g.groupby(DEFINITION, sort=True):
+        parts.append(f"H>={threshold:g} ln K" + (f", call>={min_calls}" if min_calls else ""))
+    return "; ".join(parts)
+
+
+def decision_states(g: pd.DataFrame) -> str:
+    """'median step 20, open 0.06/1.00/1.00': the summary of the states a set of pairs decided at."""
+    step = g.drop_duplicates("cluster").decision_step.median()
+    return f"step {step:g}, open {_open_digits(g)}"
+
+
+def comparability(a: pd.DataFrame, b: pd.DataFrame) -> str | None:
+    """Why the pairs a and b decided at incomparable states (None when they are comparable): other rule
+    definitions, or decision-state summaries further apart than the stated tolerances."""
+    if _definition(a) != _definition(b):
+        return f"rule definitions differ ({_definition(a)} vs {_definition(b)})"
+    step_a = a.drop_duplicates("cluster").decision_step.median()
+    step_b = b.drop_duplicates("cluster").decision_step.median()
+    if abs(step_a - step_b) > DECISION_STEP_TOLERANCE:
+        return f"median decision steps {step_a:g} vs {step_b:g} differ by more than {DECISION_STEP_TOLERANCE}"
+    open_a, open_b = _open_shares(a), _open_shares(b)
+    if open_a is not None and open_b is not None:
+        far = [f"L{i + 1} {open_a[i]:.2f} vs {open_b[i]:.2f}" for i in range(3)
+               if abs(open_a[i] - open_b[i]) > OPEN_SHARE_TOLERANCE + 1e-12]
+        if far:
+            return f"open shares differ by more than {OPEN_SHARE_TOLERANCE:g} ({', '.join(far)})"
+    return None
 
 
 def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
@@ -75,16 +123,17 @@ def intervention_section(pairs: pd.DataFrame, out: Path | None = None) -> str:
              "the handle and redraws only the source noise inside the window. *Chunk gap*: distance between the two "
              "action chunks the policy produced at the decision call (commanded displacements, flattened), over the "
              "seeds whose tables record it (named when not all do).", ""]
-    header = ["| Method | Intervention | Seeds | Episodes | States | Decision step (median) | Open L1/L2/L3 | Pairs "
-              "| Future sep. (m) | Route changed | Both success | Both-succ. route chg. | Route-change split "
-              "| Route changed per seed | Chunk gap (mm) |", "|" + "---|" * 15]
+    header = ["| Method | Intervention | Rule definition | Seeds | Episodes | States | Decision step (median) "
+              "| Open L1/L2/L3 | Pairs | Future sep. (m) | Route changed | Both success | Both-succ. route chg. "
+              "| Route-change split | Route changed per seed | Chunk gap (mm) |", "|" + "---|" * 16]
     for (backend, radius, preset, window), block in df.groupby([*GROUP, "window"], sort=False):
         for rule in _rule_order(block):
             g_rule = block[block.decision_rule == rule]
             where = f"{backend}/{preset}/{rule}" + ("" if window == 5 else f"/w{window}")
             lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`, "
                       f"window {window}, decision rule `{rule}`", "", *header]
-            for (method, kind), g in sorted(g_rule.groupby(["method", "intervention"]), key=lambda x: _rank(x[0])):
+            for (method, kind, *_), g in sorted(g_rule.groupby(["method", "intervention", *DEFINITION]),
+                                                key=lambda x: (_rank(x[0][:2]), x[0][2:])):
                 lines.append(_row(method, kind, g, where))
             lines.append("")
             lines += _contrasts(g_rule, where)
@@ -158,8 +207,10 @@ def _setting_row(rule: str, preset: str, window: int, mine: pd.DataFrame, base: 
         lo, hi = np.percentile(reps[k], [2.5, 97.5])
         cells.append(f"{arms[k].route_changed.mean():.3f} ({lo:.3f}–{hi:.3f})")
     for k in ("fm", "own"):
-        cells.append("—" if "handle" not in reps or k not in reps else _contrast_cell(
-            arms["handle"].route_changed.mean(), reps["handle"], arms[k].route_changed.mean(), reps[k]))
+        why = None if "handle" not in reps or k not in reps else comparability(arms["handle"], arms[k])
+        cells.append("—" if "handle" not in reps or k not in reps else f"not comparable: {why}" if why else
+                     _contrast_cell(arms["handle"].route_changed.mean(), reps["handle"],
+                                    arms[k].route_changed.mean(), reps[k]))
     gaps = " / ".join("—" if g.empty or "first_chunk_gap" not in g or g.first_chunk_gap.isna().all()
                       else f"{1e3 * g.first_chunk_gap.mean():.2f}" for g in arms.values())
     return (f"| {rule} | `{preset}` | {window} | {mine.seed.nunique()} / {base.seed.nunique()} | "
@@ -229,9 +280,9 @@ def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:
         have = g[g.first_chunk_gap.notna()]
         gap = f"{1e3 * have.first_chunk_gap.mean():.2f}" + (
             "" if len(have) == len(g) else f" (seed {', '.join(map(str, sorted(have.seed.unique())))})")
-    return (f"| {LABELS.get(method, method)} | {kind} | {g.seed.nunique()} | {g.cluster.nunique()} | {n_states} | "
-            f"{decision:g} | {_open_digits(g)} | {len(g)} | " + " | ".join(cells) + f" | {split} | {per_seed} | "
-            f"{gap} |")
+    return (f"| {LABELS.get(method, method)} | {kind} | {_definition(g)} | {g.seed.nunique()} | "
+            f"{g.cluster.nunique()} | {n_states} | {decision:g} | {_open_digits(g)} | {len(g)} | "
+            + " | ".join(cells) + f" | {split} | {per_seed} | {gap} |")
 
 
 def _contrast_cell(mean_a: float, reps_a: np.ndarray, mean_b: float, reps_b: np.ndarray) -> str:
@@ -243,11 +294,9 @@ def _contrast_cell(mean_a: float, reps_a: np.ndarray, mean_b: float, reps_b: np.
 
 
 def _contrasts(g: pd.DataFrame, where: str) -> list[str]:
-    """How much more the handle changes routes than resampling noise does (difference of means, 95% interval)."""
-    def reps(method, kind, metric):
-        sel = g[(g.method == method) & (g.intervention == kind)]
-        if sel.empty:
-            return None
+    """How much more the handle changes routes than resampling noise does (difference of means, 95% interval),
+    beside both sides' decision states; a contrast between incomparable decision states gets no verdict."""
+    def reps(sel, method, kind, metric):
         values = sel[metric].to_numpy(float)
         return values.mean(), two_level_bootstrap(values, sel.seed.to_numpy(), sel.state_id.to_numpy(),
                                                   f"{where}/{method}/{kind}/{metric}")
@@ -255,18 +304,28 @@ def _contrasts(g: pd.DataFrame, where: str) -> list[str]:
     rows = []
     contrasts = (("fm", "noise_resample", "SL-FM handle − FM noise resampling"),
                  ("slfm", "same_handle_new_noise", "SL-FM handle − SL-FM within-handle noise"))
+    mine = g[(g.method == "slfm") & (g.intervention == "change_handle")]
     for other_method, other_kind, label in contrasts:
+        other = g[(g.method == other_method) & (g.intervention == other_kind)]
+        if mine.empty or other.empty:
+            continue
+        states = f"{decision_states(mine)} / {decision_states(other)}"
+        why = comparability(mine, other)
+        if why is not None:
+            rows.append(f"| {label} | {states} | not comparable: {why} | not comparable |")
+            continue
         cells = []
         for metric in ("route_changed", "both_success_route_change"):
-            a, b = reps("slfm", "change_handle", metric), reps(other_method, other_kind, metric)
-            if a is None or b is None:
-                break
+            a, b = reps(mine, "slfm", "change_handle", metric), reps(other, other_method, other_kind, metric)
             cells.append(_contrast_cell(a[0], a[1], b[0], b[1]))
-        if len(cells) == 2:
-            rows.append(f"| {label} | {cells[0]} | {cells[1]} |")
+        rows.append(f"| {label} | {states} | {cells[0]} | {cells[1]} |")
     if not rows:
         return []
-    return ["| Contrast | Route changed | Both-succ. route chg. |", "|---|---|---|", *rows, ""]
+    return [f"Contrasts are drawn only between decision states of the same rule definition whose median decision "
+            f"steps lie within {DECISION_STEP_TOLERANCE} steps and whose open shares lie within "
+            f"{OPEN_SHARE_TOLERANCE:g} at every level; otherwise the row says why they are not comparable.", "",
+            "| Contrast | Decision states (handle / other side) | Route changed | Both-succ. route chg. |",
+            "|---|---|---|---|", *rows, ""]
 
 
 def depth_figure(df: pd.DataFrame, target: Path) -> None:
@@ -282,15 +341,16 @@ def depth_figure(df: pd.DataFrame, target: Path) -> None:
     for ax, metric, title in zip(axes, ("route_changed", "both_success_route_change"),
                                  ("route changed", "both-success route change"), strict=True):
         for method, kind, label in curves:
-            g = df[(df.method == method) & (df.intervention == kind)]
-            if g.empty:
-                continue
-            xs, ys, los, his = [], [], [], []
-            for depth, d in g.groupby("decision_depth"):
-                v = d[metric].to_numpy(float)
-                lo, hi = interval(v, d.seed.to_numpy(), d.state_id.to_numpy(), f"fig/{method}/{kind}/{metric}/{depth}")
-                xs.append(depth), ys.append(v.mean()), los.append(v.mean() - lo), his.append(hi - v.mean())
-            ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3, label=label)
+            by_definition = list(df[(df.method == method) & (df.intervention == kind)].groupby(DEFINITION))
+            for _, g in by_definition:  # one curve per rule definition: other definitions decide elsewhere
+                xs, ys, los, his = [], [], [], []
+                for depth, d in g.groupby("decision_depth"):
+                    v = d[metric].to_numpy(float)
+                    lo, hi = interval(v, d.seed.to_numpy(), d.state_id.to_numpy(),
+                                      f"fig/{method}/{kind}/{metric}/{depth}")
+                    xs.append(depth), ys.append(v.mean()), los.append(v.mean() - lo), his.append(hi - v.mean())
+                ax.errorbar(xs, ys, yerr=[los, his], marker="o", capsize=3,
+                            label=label if len(by_definition) == 1 else f"{label} ({_definition(g)})")
         ax.set_xlabel("decision depth: observed y (m)")
         ax.set_title(title)
         ax.set_ylim(0, 1)

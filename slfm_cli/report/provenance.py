@@ -1,0 +1,52 @@
+"""Where pooled rows came from: the report row keys whose tables were made with other versions of the
+pinned packages or on other kinds of machine (other CPUs pick other kernels: other trained weights)."""
+
+from __future__ import annotations
+
+import pandas as pd
+
+from .common import GROUP, LABELS
+
+# The key of a report row per kind of table (beside GROUP and the method): the rows it pools over seeds.
+ROW_KEYS = {
+    "avoiding_episodes": [], "avoiding_interventions": ["window"], "avoiding_control": ["search", "slots", "every"],
+    "avoiding_sources": [], "pusht_episodes": ["recipe"], "pusht_interventions": ["recipe"],
+    "crossing_samples": [],
+}
+
+
+def mixed_rows(tables: dict[str, pd.DataFrame]) -> list[dict]:
+    """One entry per report row whose seeds' tables differ in `made_with` or `machine`."""
+    found = []
+    for kind, extra in ROW_KEYS.items():
+        df = tables.get(kind)
+        if df is None or "made_with" not in df.columns:
+            continue
+        keys = [k for k in (*(GROUP if kind.startswith("avoiding_") else []), *extra, "method") if k in df.columns]
+        for values, g in df.groupby(keys, sort=True, dropna=False):
+            per_seed = g.drop_duplicates(["seed", "made_with", "machine"])
+            if per_seed.made_with.nunique() < 2 and per_seed.machine.nunique() < 2:
+                continue
+            found.append({"kind": kind, "row": dict(zip(keys, values if isinstance(values, tuple) else (values,),
+                                                        strict=True)),
+                          "made": per_seed.groupby(["made_with", "machine"]).seed.apply(sorted).to_dict()})
+    return found
+
+
+def provenance_section(tables: dict[str, pd.DataFrame]) -> str:
+    rows = mixed_rows(tables)
+    if not rows:
+        return ""
+    lines = ["## Provenance of pooled rows", "",
+             "Rows of the tables above whose seeds come from tables made with other versions of the pinned "
+             "packages (torch, mujoco, dm-control, gym-pusht, pymunk) or on another kind of CPU (a run repeats "
+             "bit for bit on one kind only). Their numbers pool instances of one recipe made apart.", "",
+             "| Table | Row | Seeds: versions, machine |", "|---|---|---|"]
+    for r in rows:
+        row = dict(r["row"])
+        method = row.pop("method")
+        where = ", ".join(f"{k} {v}" for k, v in row.items())
+        made = "; ".join(f"{', '.join(map(str, seeds))}: {versions}, {machine}"
+                         for (versions, machine), seeds in r["made"].items())
+        lines.append(f"| {r['kind']} | {LABELS.get(method, method)} ({where}) | {made} |")
+    return "\n".join(lines)

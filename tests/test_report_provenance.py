@@ -1,0 +1,54 @@
+"""The report names the rows whose tables were made with other pinned versions or on other machines."""
+
+import numpy as np
+import pandas as pd
+
+from slfm_cli.core.provenance import PINNED, stamp
+from slfm_cli.core.tables import write_table
+from slfm_cli.report import build_report, collect
+
+CONFIG = {"task": "avoiding", "method": "fm", "seed": 0, "data": {"execute_steps": 4},
+          "model": {"depth": 3}, "loss": {}, "train": {"epochs": 10}}
+
+
+def episodes(seed: int, n: int = 16) -> pd.DataFrame:
+    return pd.DataFrame({"method": "fm", "seed": seed, "eval_seed": seed, "backend": "pointmass",
+                         "l3_radius": 0.025, "episode": np.arange(n), "success": np.arange(n) % 2 == 0,
+                         "collision": False, "steps": 80, "route": ["000"] * n})
+
+
+def plant(d, seed: int, mujoco: str | None = None, cpu: str | None = None) -> None:
+    made = stamp()
+    extra = {"eval_seed": seed, "backend": "pointmass", "l3_radius": 0.025}
+    if mujoco is not None:
+        extra["versions"] = {**made["versions"], "mujoco": mujoco}
+    if cpu is not None:
+        extra["machine"] = {**made["machine"], "cpu": cpu}
+    write_table(episodes(seed), d / f"avoiding_episodes-fm-s{seed}.parquet", "avoiding_episodes",
+                {**CONFIG, "seed": seed}, extra)
+
+
+def test_rows_label_the_pinned_versions_and_the_machine(tmp_path):
+    plant(tmp_path, 0)
+    rows = collect([tmp_path])["avoiding_episodes"]
+    versions = stamp()["versions"]
+    assert rows.made_with.iloc[0] == ", ".join(f"{name} {versions[name]}" for name in PINNED)
+    assert stamp()["machine"]["cpu"] in rows.machine.iloc[0]
+
+
+def test_a_row_pooling_other_versions_or_machines_is_named(tmp_path):
+    plant(tmp_path, 0, mujoco="4.0.1")
+    plant(tmp_path, 1)
+    plant(tmp_path, 2, cpu="AMD EPYC 9B14")
+    text = build_report([tmp_path], tmp_path)
+    section = text[text.index("## Provenance of pooled rows"):]
+    row = next(line for line in section.splitlines() if line.startswith("| avoiding_episodes |"))
+    assert "FM (backend pointmass, l3_radius 0.025, preset custom " in row
+    assert "0: " in row and "mujoco 4.0.1" in row and "AMD EPYC 9B14" in row
+    assert row.count("; ") == 2  # three distinct (versions, machine): seeds 0, 1 and 2 apart
+
+
+def test_no_section_when_every_table_of_a_row_was_made_alike(tmp_path):
+    plant(tmp_path, 0)
+    plant(tmp_path, 1)
+    assert "Provenance of pooled rows" not in build_report([tmp_path], tmp_path)
