@@ -19,6 +19,7 @@ from .mi import mi_section, mi_table
 from .protocol import intervention_section
 from .provenance import provenance_section
 from .pusht import pusht_intervention_section, pusht_section
+from .scorecard import scorecard_section
 from .sources import sources_section
 
 __all__ = ["build_report", "collect"]
@@ -47,6 +48,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
         sections.append(sources_section(tables["pusht_sources"], None, ["recipe"], "PushT"))
     if "avoiding_control" in tables:
         sections.append(control_section(tables["avoiding_control"], out))
+    sections.append(scorecard_section({**tables, **derived}, out))
     sections.append(provenance_section(tables))
     text = "\n\n".join(s for s in sections if s).strip() + "\n"
     target = out / "report.md"

@@ -1,0 +1,502 @@
+"""The reproduction scorecard: every claim of the paper the harness measures, the paper's number beside
+ours, and a verdict computed from the numbers.
+
+The claims are data (`claims.toml` beside this file, one entry each); a claim names a measure, and
+the measure reads the stored tables at every setting the claim can be measured at (D3IL Avoiding at
+the presets `paper` and `cpu`, the point mass only where D3IL has no rows; PushT per base recipe).
+Verdicts:
+- a value claim: *reproduced* when the paper's number lies in our 95% interval, else *higher* or
+  *lower*; with one seed and a per-seed statistic there is no interval and the verdict says so;
+- a direction claim (the paper says A exceeds B): *reproduced* when the interval of our difference
+  lies above 0, *direction reversed* when it lies below, *inconclusive* when it covers 0;
+- a qualitative claim (where the MI peaks): *reproduced* or *not reproduced*;
+- *not measured*, with the reason, where no table or no method of the harness measures it.
+Intervals: the two-level bootstrap (seeds, then episodes / pairs / targets / samples) for means of
+per-unit values; a t-interval over seeds for per-seed statistics (route entropy).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from ..core.tables import TableError, atomic_path
+from .common import two_level_bootstrap
+
+CLAIMS_FILE = Path(__file__).with_name("claims.toml")
+AVOIDING_SETTINGS = (("d3il", "paper"), ("d3il", "cpu"))  # the point mass stands in only where these are empty
+# The paper's band rule, and the depth rule before level 1: the band holds the start, so there the band
+# rule decides at the reset state; the depth rule decides after a real prefix.
+PROTOCOL_RULES = ("band", "depth>=-0.15")
+
+
+@dataclass(frozen=True)
+class Claim:
+    id: str
+    statement: str
+    where: str
+    measure: str
+    paper: float | None = None
+    params: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Measured:
+    """One claim measured at one setting: our value with its spread and interval, and the verdict."""
+
+    setting: str
+    value: float | None
+    text: str  # ours, as shown: "0.867 ± 0.010 (0.851–0.882)"
+    verdict: str
+
+
+def load_claims(path: Path = CLAIMS_FILE) -> list[Claim]:
+    """The claims file, checked: unique ids, known measures, a number where the measure needs one."""
+    try:
+        entries = tomllib.loads(path.read_text())["claim"]
+    except (OSError, tomllib.TOMLDecodeError, KeyError) as exc:
+        raise TableError(f"report: cannot read the claims file {path} ({type(exc).__name__})") from None
+    claims, seen = [], set()
+    for entry in entries:
+        entry = dict(entry)
+        try:
+            claim = Claim(entry.pop("id"), entry.pop("statement"), entry.pop("where"), entry.pop("measure"),
+                          entry.pop("paper", None), entry)
+        except KeyError as exc:
+            raise TableError(f"report: a claim in {path} lacks {exc}") from None
+        if claim.id in seen:
+            raise TableError(f"report: claim '{claim.id}' appears twice in {path}")
+        if claim.measure not in MEASURES:
+            raise TableError(f"report: claim '{claim.id}' names an unknown measure '{claim.measure}'")
+        if claim.measure in NEEDS_PAPER and claim.paper is None:
+            raise TableError(f"report: claim '{claim.id}' ({claim.measure}) needs the paper's number")
+        seen.add(claim.id)
+        claims.append(claim)
+    return claims
+
+
+# --- intervals and verdicts -------------------------------------------------------------------------------
+def bootstrap_interval(values: np.ndarray, seeds: np.ndarray, units: np.ndarray, purpose: str
+                       ) -> tuple[float, float, np.ndarray]:
+    reps = two_level_bootstrap(np.asarray(values, float), np.asarray(seeds), np.asarray(units), purpose)
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    return float(lo), float(hi), reps
+
+
+def seed_interval(per_seed: np.ndarray) -> tuple[float, float] | None:
+    """95% t-interval of the mean over seeds; None with one seed."""
+    from scipy.stats import t
+
+    n = len(per_seed)
+    if n < 2:
+        return None
+    half = t.ppf(0.975, n - 1) * per_seed.std(ddof=1) / math.sqrt(n)
+    return float(per_seed.mean() - half), float(per_seed.mean() + half)
+
+
+def value_verdict(paper: float, interval: tuple[float, float] | None, mean: float) -> str:
+    if interval is None:
+        side = "higher" if mean > paper else "lower" if mean < paper else "equal"
+        return f"{side} (no interval: one seed)"
+    lo, hi = interval
+    if lo - 1e-12 <= paper <= hi + 1e-12:
+        return "reproduced"
+    return "higher" if lo > paper else "lower"
+
+
+def direction_verdict(interval: tuple[float, float]) -> str:
+    lo, hi = interval
+    if lo > 0:
+        return "reproduced"
+    if hi < 0:
+        return "direction reversed"
+    return "inconclusive (interval covers 0)"
+
+
+def _spread_text(per_seed: np.ndarray, interval: tuple[float, float] | None, digits: int = 3) -> str:
+    text = f"{per_seed.mean():.{digits}f}"
+    if len(per_seed) > 1:
+        text += f" ± {per_seed.std(ddof=1):.{digits}f}"
+    text += f" ({len(per_seed)} seed{'s' if len(per_seed) != 1 else ''})"
+    if interval is not None:
+        text += f" [{interval[0]:.{digits}f}, {interval[1]:.{digits}f}]"
+    return text
+
+
+# --- settings ---------------------------------------------------------------------------------------------
+def _avoiding_settings(df: pd.DataFrame, methods: list[str]) -> list[tuple[str, pd.DataFrame]]:
+    """(label, rows) per setting at which every method of the claim has rows."""
+    base = df[df.l3_radius == 0.025] if "l3_radius" in df.columns else df
+    out = []
+    for backend, preset in AVOIDING_SETTINGS:
+        rows = base[(base.backend == backend) & (base.preset == preset)]
+        if all((rows.method == m).any() for m in methods):
+            out.append((f"D3IL Panda, preset `{preset}`", rows))
+    if not out:
+        rows = base[(base.backend == "pointmass") & (base.preset == "cpu")]
+        if all((rows.method == m).any() for m in methods):
+            out.append(("point mass, preset `cpu`", rows))
+    return out
+
+
+# --- measures ---------------------------------------------------------------------------------------------
+def _success(tables, claim: Claim) -> list[Measured]:
+    episodes = tables.get("avoiding_episodes")
+    if episodes is None:
+        return []
+    out = []
+    for label, rows in _avoiding_settings(episodes, [claim.params["method"]]):
+        g = rows[rows.method == claim.params["method"]]
+        lo, hi, _ = bootstrap_interval(g.success.to_numpy(float), g.seed.to_numpy(), g.episode.to_numpy(),
+                                       f"scorecard/{claim.id}/{label}")
+        per_seed = g.groupby("seed").success.mean().to_numpy()
+        mean = g.success.mean()
+        out.append(Measured(label, mean, _spread_text(per_seed, (lo, hi)), value_verdict(claim.paper, (lo, hi), mean)))
+    return out
+
+
+def _entropy(tables, claim: Claim) -> list[Measured]:
+    from .avoiding import per_seed as avoiding_per_seed
+
+    episodes = tables.get("avoiding_episodes")
+    if episodes is None:
+        return []
+    out = []
+    for label, rows in _avoiding_settings(episodes, [claim.params["method"]]):
+        stats = avoiding_per_seed(rows[rows.method == claim.params["method"]])
+        values = stats.entropy.to_numpy(float)
+        interval = seed_interval(values)
+        out.append(Measured(label, values.mean(), _spread_text(values, interval),
+                            value_verdict(claim.paper, interval, values.mean())))
+    return out
+
+
+def _difference(a: pd.DataFrame, b: pd.DataFrame, metric: str, unit: str, purpose: str) -> tuple[float, tuple]:
+    """Difference of means a - b with the 95% interval of independent bootstrap replicates' difference."""
+    _, _, reps_a = bootstrap_interval(a[metric].to_numpy(float), a.seed.to_numpy(), a[unit].to_numpy(), f"{purpose}/a")
+    _, _, reps_b = bootstrap_interval(b[metric].to_numpy(float), b.seed.to_numpy(), b[unit].to_numpy(), f"{purpose}/b")
+    lo, hi = np.percentile(reps_a - reps_b, [2.5, 97.5])
+    return float(a[metric].mean() - b[metric].mean()), (float(lo), float(hi))
+
+
+def _direction(claim: Claim, label: str, diff: float, interval: tuple, seeds: str) -> Measured:
+    text = f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] ({seeds})"
+    return Measured(label, diff, text, direction_verdict(interval))
+
+
+def _success_difference(tables, claim: Claim) -> list[Measured]:
+    episodes = tables.get("avoiding_episodes")
+    if episodes is None:
+        return []
+    method, other = claim.params["method"], claim.params["other"]
+    out = []
+    for label, rows in _avoiding_settings(episodes, [method, other]):
+        a, b = rows[rows.method == method], rows[rows.method == other]
+        diff, interval = _difference(a, b, "success", "episode", f"scorecard/{claim.id}/{label}")
+        out.append(_direction(claim, label, diff, interval, f"{a.seed.nunique()} / {b.seed.nunique()} seeds"))
+    return out
+
+
+def _pusht_rows(tables, methods: list[str]) -> list[tuple[str, pd.DataFrame]]:
+    episodes = tables.get("pusht_episodes")
+    if episodes is None:
+        return []
+    base = episodes[~episodes.recipe.str.contains(r" \+ ", regex=True)]
+    return [(f"PushT, recipe `{recipe}`", g) for recipe, g in base.groupby("recipe", sort=True)
+            if all((g.method == m).any() for m in methods)]
+
+
+def _coverage(tables, claim: Claim) -> list[Measured]:
+    out = []
+    for label, rows in _pusht_rows(tables, [claim.params["method"]]):
+        g = rows[rows.method == claim.params["method"]]
+        lo, hi, _ = bootstrap_interval(g.max_coverage.to_numpy(float), g.seed.to_numpy(), g.episode.to_numpy(),
+                                       f"scorecard/{claim.id}/{label}")
+        per_seed = g.groupby("seed").max_coverage.mean().to_numpy()
+        out.append(Measured(label, g.max_coverage.mean(), _spread_text(per_seed, (lo, hi)),
+                            value_verdict(claim.paper, (lo, hi), g.max_coverage.mean())))
+    return out
+
+
+def _coverage_difference(tables, claim: Claim) -> list[Measured]:
+    method, other = claim.params["method"], claim.params["other"]
+    out = []
+    for label, rows in _pusht_rows(tables, [method, other]):
+        a, b = rows[rows.method == method], rows[rows.method == other]
+        diff, interval = _difference(a, b, "max_coverage", "episode", f"scorecard/{claim.id}/{label}")
+        out.append(_direction(claim, label, diff, interval, f"{a.seed.nunique()} / {b.seed.nunique()} seeds"))
+    return out
+
+
+def _protocol_pairs(tables, methods: list[str]) -> list[tuple[str, pd.DataFrame]]:
+    """(setting, prepared pairs) at window 5 for the paper's band rule and for the depth rule before level 1
+    (a real prefix); the label names the rule and where it decided (median decision step)."""
+    from .protocol import prepare
+
+    pairs = tables.get("avoiding_interventions")
+    if pairs is None:
+        return []
+    df = prepare(pairs)
+    out = []
+    for rule in PROTOCOL_RULES:
+        at_rule = df[(df.decision_rule == rule) & (df.window == 5)]
+        for label, rows in _avoiding_settings(at_rule, methods):
+            step = rows.drop_duplicates("cluster").decision_step.median()
+            out.append((f"{label}, rule `{rule}` (median decision step {step:g})", rows))
+    return out
+
+
+def _intervention(tables, claim: Claim) -> list[Measured]:
+    p = claim.params
+    out = []
+    for label, rows in _protocol_pairs(tables, [p["method"]]):
+        g = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
+        if g.empty:
+            continue
+        lo, hi, _ = bootstrap_interval(g[p["metric"]].to_numpy(float), g.seed.to_numpy(), g.state_id.to_numpy(),
+                                       f"scorecard/{claim.id}/{label}")
+        per_seed = g.groupby("seed")[p["metric"]].mean().to_numpy()
+        out.append(Measured(label, g[p["metric"]].mean(), _spread_text(per_seed, (lo, hi)),
+                            value_verdict(claim.paper, (lo, hi), g[p["metric"]].mean())))
+    return out
+
+
+def _intervention_difference(tables, claim: Claim) -> list[Measured]:
+    from .protocol import comparability
+
+    p = claim.params
+    out = []
+    for label, rows in _protocol_pairs(tables, [p["method"], p["other"]]):
+        a = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
+        b = rows[(rows.method == p["other"]) & (rows.intervention == p["other_intervention"])]
+        if a.empty or b.empty:
+            continue
+        why = comparability(a, b)
+        if why is not None:
+            out.append(Measured(label, None, "—", f"not comparable: {why}"))
+            continue
+        diff, interval = _difference(a, b, p["metric"], "state_id", f"scorecard/{claim.id}/{label}")
+        out.append(_direction(claim, label, diff, interval, f"{a.seed.nunique()} / {b.seed.nunique()} seeds"))
+    return out
+
+
+def _mi_curves(tables, claim: Claim) -> list[tuple[str, pd.DataFrame]]:
+    mi = tables.get("mi")
+    if mi is None or mi.empty:
+        return []
+    mine = mi[mi.method == claim.params["method"]]
+    return [(label, rows) for label, rows in _avoiding_settings(mine, [claim.params["method"]])]
+
+
+def _peak(curve: pd.DataFrame, target: str) -> pd.Series:
+    t = curve[curve.target == target]
+    return t.loc[t.mi_nats.idxmax()]
+
+
+def _level_step(tables, setting_rows: pd.DataFrame, method: str, level: int) -> float | None:
+    """Median env step at which successful episodes first enter route level `level`'s band."""
+    from tasks.avoiding import BAND_HALF_WIDTH, L1_Y, L2_Y
+
+    steps = tables.get("avoiding_steps")
+    episodes = tables.get("avoiding_episodes")
+    if steps is None or episodes is None:
+        return None
+    keys = setting_rows[["backend", "preset"]].drop_duplicates()
+    ok = episodes.merge(keys, on=["backend", "preset"])
+    ok = ok[(ok.method == method) & ok.success][["seed", "episode"]]
+    s = steps.merge(keys, on=["backend", "preset"]) if "preset" in steps.columns else steps
+    s = s[s.method == method].merge(ok, on=["seed", "episode"])
+    y_level = (L1_Y, L2_Y)[level - 1] - BAND_HALF_WIDTH
+    first = s[s.y >= y_level].groupby(["seed", "episode"]).step.min()
+    return float(first.median()) if len(first) else None
+
+
+def _mi_before_level(tables, claim: Claim) -> list[Measured]:
+    out = []
+    for label, curve in _mi_curves(tables, claim):
+        peak = _peak(curve, claim.params["target"])
+        reach = _level_step(tables, curve, claim.params["method"], int(claim.params["level"]))
+        if reach is None:
+            out.append(Measured(label, None, f"peak at step {int(peak.step)}", "not measured: no per-step table"))
+            continue
+        ok = peak.step < reach
+        out.append(Measured(label, float(peak.step), f"peak at step {int(peak.step)} ({peak.mi_nats:.3f} nats); "
+                            f"level {claim.params['level']} reached at step {reach:g} (median)",
+                            "reproduced" if ok else "not reproduced"))
+    return out
+
+
+def _mi_later(tables, claim: Claim) -> list[Measured]:
+    out = []
+    for label, curve in _mi_curves(tables, claim):
+        mine, other = _peak(curve, claim.params["target"]), _peak(curve, claim.params["other_target"])
+        out.append(Measured(label, float(mine.step), f"{claim.params['target']} peak at step {int(mine.step)}, "
+                            f"{claim.params['other_target']} at step {int(other.step)}",
+                            "reproduced" if mine.step > other.step else "not reproduced"))
+    return out
+
+
+def _mi_weaker(tables, claim: Claim) -> list[Measured]:
+    target = claim.params["target"]
+    digits = [d for d in ("digit0", "digit1", "digit2") if d != target]
+    out = []
+    for label, curve in _mi_curves(tables, claim):
+        mine = _peak(curve, target).mi_nats
+        others = {d: _peak(curve, d).mi_nats for d in digits}
+        text = f"{target} peak {mine:.3f} nats; " + ", ".join(f"{d} {v:.3f}" for d, v in others.items())
+        out.append(Measured(label, float(mine), text,
+                            "reproduced" if all(mine < v for v in others.values()) else "not reproduced"))
+    return out
+
+
+def _control_runs(tables, claim: Claim) -> list[tuple[str, pd.DataFrame]]:
+    rows = tables.get("avoiding_control")
+    if rows is None:
+        return []
+    rows = rows[(rows.method == claim.params["method"]) & (rows.search != "none")]
+    out = []
+    for label, setting in _avoiding_settings(rows, [claim.params["method"]]):
+        for (search, slots, every), g in setting.groupby(["search", "slots", "every"], sort=True):
+            out.append((f"{label}, {search} {slots} x {every}", g))
+    return out
+
+
+def _control_breadth(tables, claim: Claim) -> list[Measured]:
+    from .control import REACHED
+
+    n = int(claim.params["targets"])
+    out = []
+    for label, g in _control_runs(tables, claim):
+        values, seeds, units = [], [], []
+        for seed, s in g.groupby("seed"):
+            order = s.sort_values("free_success", ascending=False, kind="stable").iloc[:n]
+            if len(order) < n:
+                continue
+            values += list((order.test_success >= REACHED).astype(float))
+            seeds += [seed] * n
+            units += list(range(n))
+        if not values:
+            continue
+        values, seeds, units = np.array(values), np.array(seeds), np.array(units)
+        lo, hi, _ = bootstrap_interval(values, seeds, units, f"scorecard/{claim.id}/{label}")
+        per_seed = pd.Series(values).groupby(seeds).mean().to_numpy()
+        out.append(Measured(label + " (held-out streams)", values.mean(), _spread_text(per_seed, (lo, hi)),
+                            value_verdict(claim.paper, (lo, hi), values.mean())))
+    return out
+
+
+def _control_free(tables, claim: Claim) -> list[Measured]:
+    out = []
+    for label, g in _control_runs(tables, claim):
+        per_seed = g.groupby("seed").free_success.mean().to_numpy()
+        targets = g.target.astype("category").cat.codes.to_numpy()
+        lo, hi, _ = bootstrap_interval(g.free_success.to_numpy(float), g.seed.to_numpy(), targets,
+                                       f"scorecard/{claim.id}/{label}")
+        out.append(Measured(label, float(per_seed.mean()), _spread_text(per_seed, (lo, hi)),
+                            value_verdict(claim.paper, (lo, hi), float(g.free_success.mean()))))
+    return out
+
+
+def _crossing(tables, claim: Claim) -> list[Measured]:
+    per_seed = _crossing_per_seed(tables, claim.params["method"], claim.params["metric"])
+    if per_seed is None:
+        return []
+    interval = seed_interval(per_seed)
+    return [Measured("crossing diagnostic", float(per_seed.mean()), _spread_text(per_seed, interval),
+                     value_verdict(claim.paper, interval, float(per_seed.mean())))]
+
+
+def _crossing_difference(tables, claim: Claim) -> list[Measured]:
+    a = _crossing_per_seed(tables, claim.params["method"], claim.params["metric"])
+    b = _crossing_per_seed(tables, claim.params["other"], claim.params["metric"])
+    if a is None or b is None:
+        return []
+    diff = float(a.mean() - b.mean())
+    if len(a) < 2 or len(b) < 2:
+        return [Measured("crossing diagnostic", diff, f"{diff:+.3f} (one seed)", "inconclusive (one seed)")]
+    from scipy.stats import t
+
+    se = math.sqrt(a.var(ddof=1) / len(a) + b.var(ddof=1) / len(b))
+    half = t.ppf(0.975, len(a) + len(b) - 2) * se
+    return [_direction(claim, "crossing diagnostic", diff, (diff - half, diff + half),
+                       f"{len(a)} / {len(b)} seeds")]
+
+
+def _crossing_per_seed(tables, method: str, metric: str) -> np.ndarray | None:
+    from protocols.crossing_eval import crossing_metrics
+
+    samples = tables.get("crossing_samples")
+    if samples is None or not (samples.method == method).any():
+        return None
+    return np.array([crossing_metrics(g)[metric] for _, g in samples[samples.method == method].groupby("seed")])
+
+
+def _not_run(tables, claim: Claim) -> list[Measured]:
+    return []
+
+
+MEASURES = {
+    "avoiding_success": _success, "avoiding_entropy": _entropy, "avoiding_success_difference": _success_difference,
+    "pusht_coverage": _coverage, "pusht_coverage_difference": _coverage_difference,
+    "intervention": _intervention, "intervention_difference": _intervention_difference,
+    "mi_peak_before_level": _mi_before_level, "mi_peak_later": _mi_later, "mi_peak_weaker": _mi_weaker,
+    "control_breadth": _control_breadth, "control_free": _control_free,
+    "crossing": _crossing, "crossing_difference": _crossing_difference, "not_run": _not_run,
+}
+NEEDS_PAPER = {"avoiding_success", "avoiding_entropy", "pusht_coverage", "intervention", "control_breadth",
+               "control_free", "crossing"}
+
+
+def score(tables: dict[str, pd.DataFrame], claims: list[Claim]) -> pd.DataFrame:
+    """One row per (claim, setting); a claim measured nowhere gets one 'not measured' row with its reason."""
+    rows = []
+    for claim in claims:
+        measured = MEASURES[claim.measure](tables, claim)
+        if not measured:
+            reason = claim.params.get("reason") or "no table of this run measures it"
+            measured = [Measured("—", None, "—", f"not measured: {reason}")]
+        for m in measured:
+            rows.append({"claim": claim.id, "statement": claim.statement, "where": claim.where,
+                         "paper": claim.paper, "setting": m.setting, "ours": m.text, "verdict": m.verdict})
+    return pd.DataFrame(rows, columns=["claim", "statement", "where", "paper", "setting", "ours", "verdict"])
+
+
+def _table(rows: pd.DataFrame) -> list[str]:
+    lines = ["| Claim | Where | Paper | Setting | Ours | Verdict |", "|---|---|---|---|---|---|"]
+    for r in rows.itertuples():
+        paper = "—" if r.paper is None or (isinstance(r.paper, float) and math.isnan(r.paper)) else f"{r.paper:.3f}"
+        lines.append(f"| {r.statement} | {r.where} | {paper} | {r.setting} | {r.ours} | {r.verdict} |")
+    return lines
+
+
+def scorecard_section(tables: dict[str, pd.DataFrame], out: Path) -> str:
+    """The section of the main report (measured claims only) and `reproduction.md` (every claim)."""
+    rows = score(tables, load_claims())
+    measured = rows[~rows.verdict.str.startswith("not measured")]
+    if measured.empty:
+        return ""
+    counts = measured.verdict.str.split(" ").str[0].str.rstrip(":").value_counts()
+    summary = ", ".join(f"{n} {v}" for v, n in counts.items())
+    intro = ["Each claim of the paper the harness measures, the paper's number beside ours (mean ± s.d. over seeds, "
+             "95% interval in brackets: two-level bootstrap for rates, t over seeds for route entropy and the "
+             "crossing metrics) and the verdict the numbers give (reproduced: the paper's number lies in our "
+             "interval; higher / lower; for a direction claim reproduced / direction reversed / inconclusive). "
+             f"Measured here: {len(measured)} rows ({summary}); "
+             f"{rows[rows.verdict.str.startswith('not measured')].claim.nunique()} claims not measured "
+             "(listed with their reasons in `reproduction.md`)."]
+    text = "\n".join(["# Reproduction scorecard", "", *intro, "", *_table(rows)]) + "\n"
+    target = out / "reproduction.md"
+    tmp = atomic_path(target)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return "\n".join(["## Reproduction scorecard", "", *intro, "", *_table(measured)])
+

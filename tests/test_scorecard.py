@@ -1,0 +1,186 @@
+"""The reproduction scorecard: claims are data, verdicts follow from planted numbers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from slfm_cli.core.tables import TableError
+from slfm_cli.report.scorecard import (
+    MEASURES,
+    Claim,
+    direction_verdict,
+    load_claims,
+    score,
+    scorecard_section,
+    value_verdict,
+)
+
+LABELLED = {"backend": "d3il", "l3_radius": 0.025, "preset": "cpu"}
+
+
+def episodes(method: str, rate: float, seeds=(0, 1, 2), n: int = 200, routes=("000", "111")) -> pd.DataFrame:
+    parts = []
+    for seed in seeds:
+        ok = np.arange(n) < round(rate * n)
+        route = [routes[i % len(routes)] for i in range(n)]
+        parts.append(pd.DataFrame({"method": method, "seed": seed, "episode": np.arange(n), "success": ok,
+                                   "collision": ~ok, "steps": 80, "route": route}))
+    return pd.concat(parts, ignore_index=True).assign(**LABELLED)
+
+
+def claim(measure: str, paper=None, **params) -> Claim:
+    return Claim(f"test/{measure}", "a planted claim", "nowhere", measure, paper, params)
+
+
+def verdicts(tables, c: Claim) -> list[str]:
+    return score(tables, [c]).verdict.tolist()
+
+
+def test_the_claims_file_covers_the_papers_tables_and_loads_cleanly():
+    claims = load_claims()
+    ids = {c.id for c in claims}
+    assert len(ids) == len(claims)
+    assert all(c.measure in MEASURES for c in claims)
+    for method in ("slfm", "slfm-nolift", "fm", "cpd", "mm-fm", "modal-coupling"):  # the Avoiding table's cells
+        assert {f"avoiding/success/{method}", f"avoiding/entropy/{method}"} <= ids
+    for method in ("slfm", "fm", "cpd", "mm-fm", "modal-coupling", "z-field"):  # the PushT column
+        assert f"pusht/coverage/{method}" in ids
+    for cell in ("future_sep_m", "route_changed", "both_success", "both_success_route_change"):
+        assert {f"intervene/slfm/change_handle/{cell}", f"intervene/fm/noise_resample/{cell}",
+                f"intervene/z-field/change_z/{cell}"} <= ids
+    assert {"control/breadth10", "control/breadth15", "control/breadth24", "mi/digit0-before-obstacle1",
+            "mi/digit1-later", "mi/digit2-weaker", "mi/success-small", "crossing/composite/slfm"} <= ids
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ('[[claim]]\nid = "a"\nstatement = "s"\nwhere = "w"\nmeasure = "nope"\n', "unknown measure 'nope'"),
+    ('[[claim]]\nid = "a"\nstatement = "s"\nwhere = "w"\nmeasure = "avoiding_success"\nmethod = "fm"\n',
+     "needs the paper's number"),
+    ('[[claim]]\nid = "a"\nstatement = "s"\nwhere = "w"\nmeasure = "not_run"\n' * 2, "appears twice"),
+    ('[[claim]]\nstatement = "s"\n', "lacks 'id'"),
+    ("claim = [", "cannot read the claims file"),
+])
+def test_a_bad_claims_file_is_one_error(tmp_path, text, needle):
+    path = tmp_path / "claims.toml"
+    path.write_text(text)
+    with pytest.raises(TableError, match=needle):
+        load_claims(path)
+
+
+def test_value_verdict_rules():
+    assert value_verdict(0.8, (0.75, 0.85), 0.8) == "reproduced"
+    assert value_verdict(0.7, (0.75, 0.85), 0.8) == "higher"
+    assert value_verdict(0.9, (0.75, 0.85), 0.8) == "lower"
+    assert value_verdict(0.9, None, 0.8) == "lower (no interval: one seed)"
+    assert direction_verdict((0.01, 0.2)) == "reproduced"
+    assert direction_verdict((-0.2, -0.01)) == "direction reversed"
+    assert direction_verdict((-0.1, 0.1)) == "inconclusive (interval covers 0)"
+
+
+@pytest.mark.parametrize(("rate", "verdict"), [(0.825, "reproduced"), (0.95, "higher"), (0.5, "lower")])
+def test_success_claims_on_planted_episodes(rate, verdict):
+    tables = {"avoiding_episodes": episodes("slfm", rate)}
+    rows = score(tables, [claim("avoiding_success", 0.825, method="slfm")])
+    assert rows.verdict.tolist() == [verdict]
+    assert rows.setting.iloc[0] == "D3IL Panda, preset `cpu`" and "(3 seeds)" in rows.ours.iloc[0]
+
+
+def test_each_setting_is_its_own_row_and_the_paper_preset_comes_first():
+    tables = {"avoiding_episodes": pd.concat([episodes("slfm", 0.825), episodes("slfm", 0.95, seeds=(0,)).assign(
+        preset="paper")])}
+    rows = score(tables, [claim("avoiding_success", 0.825, method="slfm")])
+    assert rows.setting.tolist() == ["D3IL Panda, preset `paper`", "D3IL Panda, preset `cpu`"]
+    assert rows.verdict.tolist() == ["higher", "reproduced"]
+
+
+def test_entropy_with_one_seed_has_no_interval():
+    tables = {"avoiding_episodes": episodes("fm", 1.0, seeds=(0,))}  # two routes, equal: entropy ln 2 / ln 24
+    rows = score(tables, [claim("avoiding_entropy", 0.9, method="fm")])
+    assert rows.verdict.tolist() == ["lower (no interval: one seed)"]
+    assert rows.ours.iloc[0].startswith(f"{np.log(2) / np.log(24):.3f} (1 seed)")
+
+
+@pytest.mark.parametrize(("a", "b", "verdict"), [(0.9, 0.6, "reproduced"), (0.6, 0.9, "direction reversed"),
+                                                 (0.8, 0.8, "inconclusive (interval covers 0)")])
+def test_direction_claims(a, b, verdict):
+    tables = {"avoiding_episodes": pd.concat([episodes("slfm", a), episodes("fm", b)])}
+    assert verdicts(tables, claim("avoiding_success_difference", 0.027, method="slfm", other="fm")) == [verdict]
+
+
+def pairs(method: str, kind: str, changed: float, threshold: float, rule: str = "band", step: int = 0):
+    n = 40
+    rows = [{"method": method, "seed": seed, "state_id": s, "decision_rule": rule, "decision_depth": np.nan,
+             "decision_step": step, "intervention": kind, "handle_a": 0, "handle_b": 1, "route_a": "000",
+             "route_b": "012" if s < changed * n else "000", "success_a": True, "success_b": True,
+             "future_sep_m": 0.1, "entropy_threshold": threshold, "min_prefix_calls": 0, "window": 5}
+            for seed in (0, 1) for s in range(n)]
+    return pd.DataFrame(rows).assign(**LABELLED)
+
+
+def test_intervention_cells_and_their_guarded_contrast():
+    mine = pairs("slfm", "change_handle", 0.9, 0.5)
+    fm = pairs("fm", "noise_resample", 0.5, 0.5)
+    tables = {"avoiding_interventions": pd.concat([mine, fm])}
+    cell = score(tables, [claim("intervention", 0.9, method="slfm", intervention="change_handle",
+                                metric="route_changed")])
+    assert cell.verdict.tolist() == ["reproduced"] and "rule `band` (median decision step 0)" in cell.setting.iloc[0]
+    contrast = claim("intervention_difference", 0.144, method="slfm", intervention="change_handle", other="fm",
+                     other_intervention="noise_resample", metric="route_changed")
+    assert verdicts(tables, contrast)[0].startswith("not comparable: rule definitions differ")
+    same_rule = {"avoiding_interventions": pd.concat([pairs("slfm", "change_handle", 0.9, 0.0), fm])}
+    assert verdicts(same_rule, contrast) == ["reproduced"]
+
+
+def test_mi_claims_read_peaks_and_the_level_step():
+    curve = []
+    for target, peak_step, peak in (("digit0", 8, 0.4), ("digit1", 26, 0.41), ("digit2", 50, 0.3),
+                                    ("success", 30, 0.02)):
+        for step in range(0, 76, 2):
+            curve.append({"method": "slfm", **LABELLED, "step": step, "target": target,
+                          "mi_nats": peak if step == peak_step else 0.01})
+    eps = episodes("slfm", 1.0, seeds=(0,), n=4)
+    entering_l1 = -0.1 - 0.03  # the level-1 band's lower edge, reached at step 15
+    steps = pd.DataFrame([{"method": "slfm", "seed": 0, "episode": e, "step": t, "x": 0.5,
+                           "y": entering_l1 + 0.01 * (t - 15)} for e in range(4) for t in range(1, 40)]
+                         ).assign(**LABELLED)
+    tables = {"mi": pd.DataFrame(curve), "avoiding_episodes": eps, "avoiding_steps": steps}
+    before = score(tables, [claim("mi_peak_before_level", method="slfm", target="digit0", level=1)])
+    assert before.verdict.tolist() == ["reproduced"] and "level 1 reached at step 15" in before.ours.iloc[0]
+    assert verdicts(tables, claim("mi_peak_later", method="slfm", target="digit1", other_target="digit0")) == [
+        "reproduced"]
+    assert verdicts(tables, claim("mi_peak_later", method="slfm", target="digit0", other_target="digit1")) == [
+        "not reproduced"]
+    assert verdicts(tables, claim("mi_peak_weaker", method="slfm", target="digit2")) == ["reproduced"]
+    assert verdicts(tables, claim("mi_peak_weaker", method="slfm", target="digit1")) == ["not reproduced"]
+
+
+def test_control_breadth_counts_targets_reached_on_held_out_streams():
+    routes = [f"{a}{b}{c}" for a in "01" for b in "012" for c in "0123"]
+    rows = pd.DataFrame({"method": "slfm", "seed": 0, "target": routes, "search": "exhaustive", "slots": 4,
+                         "every": 5, "free_success": np.linspace(0.5, 0.0, 24), "fit_success": 1.0,
+                         "test_success": [1.0] * 12 + [0.0] * 12}).assign(**LABELLED)
+    tables = {"avoiding_control": rows}
+    ten = score(tables, [claim("control_breadth", 1.0, method="slfm", targets=10)])
+    assert ten.verdict.tolist() == ["reproduced"]  # the 10 most frequent targets are all reached
+    all24 = score(tables, [claim("control_breadth", 0.917, method="slfm", targets=24)])
+    assert all24.verdict.tolist() == ["lower"] and all24.ours.iloc[0].startswith("0.500")
+
+
+def test_not_measured_rows_say_why():
+    rows = score({}, [claim("not_run", reason="not a task here"), claim("avoiding_success", 0.8, method="slfm")])
+    assert rows.verdict.tolist() == ["not measured: not a task here",
+                                     "not measured: no table of this run measures it"]
+
+
+def test_the_section_lists_measured_claims_and_the_file_every_claim(tmp_path):
+    tables = {"avoiding_episodes": episodes("slfm", 0.825)}
+    text = scorecard_section(tables, tmp_path)
+    assert text.startswith("## Reproduction scorecard") and "SL-FM success on Avoiding" in text
+    assert "not measured" not in text.split("\n", 4)[-1].replace("claims not measured", "")
+    whole = (tmp_path / "reproduction.md").read_text()
+    assert "BeT" in whole and "not measured: D3IL Aligning is not a task of this harness" in whole
+    assert len([line for line in whole.splitlines() if line.startswith("| ") and "---" not in line]) - 1 == len(
+        score(tables, load_claims()))
+    assert scorecard_section({}, tmp_path / "none") == "" and not (tmp_path / "none").exists()
