@@ -34,6 +34,10 @@ from .rollout import CallLog, OpenLoopSchedule, Rollouts, StepLog, per_row
 
 ALL_ROUTES = tuple(f"{a}{b}{c}" for a in range(2) for b in range(3) for c in range(4))
 SEARCHES = ("exhaustive", "cem")
+# `stream`: the scheduled calls draw their source noise from the episode's stream, as free sampling does;
+# `zero`: they take the forced handle's mean (noise 0), so a fully scheduled rollout from the fixed start
+# is the same on every stream and its fit score is its test score: the most the handle alone controls.
+SOURCE_NOISE = ("stream", "zero")
 MIN_TEST_EPISODES = 32  # held-out streams per target: fewer make its test success rate too coarse to compare
 MAX_RANGE_EPISODES = 100_000  # a range's rollouts run as one batch (as deploy --episodes)
 NO_PATH = {"path_episode": -1, "path": None, "path_handle": None, "path_decisions": None}  # rows with no figure path
@@ -52,6 +56,7 @@ class ControlConfig:
     iterations: int = 4
     smoothing: float = 0.7  # new = smoothing * elite frequencies + (1 - smoothing) * old
     seed: int = 0
+    source_noise: str = "stream"  # one of SOURCE_NOISE
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -83,7 +88,7 @@ def parse_range(text: str, option: str, at_least: int = 1) -> tuple[int, int]:
 
 
 def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray, episodes: np.ndarray,
-                      every: int) -> pd.DataFrame:
+                      every: int, zero_noise: bool = False) -> pd.DataFrame:
     """Every schedule (S, slots) on every stream episode, one batch: rows (schedule, episode, route, success)."""
     n_s, n_e = len(schedules), len(episodes)
     rows_schedule = np.repeat(np.arange(n_s), n_e)
@@ -91,7 +96,7 @@ def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray,
     per_call = np.repeat(schedules, every, axis=1)  # (S, slots * every)
     handles = per_call[rows_schedule].T  # (calls, rows)
     runner = Rollouts(ck, seed, AvoidingEnv(len(rows_episode), physics))
-    plan = None if (schedules < 0).all() else OpenLoopSchedule(handles)  # all free: plain deployment
+    plan = None if (schedules < 0).all() else OpenLoopSchedule(handles, zero_noise)  # all free: plain deployment
     state = runner.run(runner.initial(rows_episode), schedule=plan)
     return pd.DataFrame({"schedule": rows_schedule, "episode": rows_episode,
                          "route": [route_string(d) for d in state.env.route_digits],
@@ -99,7 +104,7 @@ def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray,
 
 
 def schedule_paths(ck: Checkpoint, physics, seed: int, schedules: np.ndarray, episodes: np.ndarray,
-                   every: int) -> list[dict]:
+                   every: int, zero_noise: bool = False) -> list[dict]:
     """Rollout i of schedule i on stream episode i, logged: its TCP path (start, then after each
     step), the handle that produced each step's action and the path indices of the slot decisions.
 
@@ -109,7 +114,7 @@ def schedule_paths(ck: Checkpoint, physics, seed: int, schedules: np.ndarray, ep
     state = runner.initial(np.asarray(episodes))
     start = state.history[:, -1, AvoidingEnv.POSITION].copy()
     steps, calls = StepLog(), CallLog()
-    runner.run(state, schedule=OpenLoopSchedule(per_call), steps_log=steps, calls_log=calls)
+    runner.run(state, schedule=OpenLoopSchedule(per_call, zero_noise), steps_log=steps, calls_log=calls)
     traj = per_row(steps, len(episodes))
     row, step, call = (np.concatenate(x) for x in (calls.row, calls.step, calls.call))
     handle = np.concatenate(calls.handle)
@@ -134,14 +139,17 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     """One row per target: chosen schedule, fit and test success, free baseline, test route histogram."""
     if not ck.policy.has_handles:
         raise ConfigError(f"method '{ck.cfg.method}' has no handles to select: only its free-sampling row exists")
+    if cfg.source_noise not in SOURCE_NOISE:
+        raise ConfigError(f"--source-noise must be one of {', '.join(SOURCE_NOISE)}, got '{cfg.source_noise}'")
     K = ck.policy.n_handles
+    zero = cfg.source_noise == "zero"
     fit = np.arange(*cfg.fit_episodes)
     test = np.arange(*cfg.test_episodes)
     if cfg.search == "exhaustive":
         if K ** cfg.slots > 4096:
             raise ConfigError(f"--search exhaustive: {K}^{cfg.slots} schedules is too many; use --search cem")
         candidates = np.array(list(itertools.product(range(K), repeat=cfg.slots)), dtype=np.int64)
-        outcomes = rollout_schedules(ck, physics, cfg.seed, candidates, fit, cfg.every)
+        outcomes = rollout_schedules(ck, physics, cfg.seed, candidates, fit, cfg.every, zero)
         chosen = {}
         for target in cfg.targets:
             rate = _reached(outcomes, target).groupby(outcomes.schedule).mean()
@@ -150,11 +158,12 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     else:
         chosen = _cem(ck, cfg, physics, fit, K)
     schedules = np.stack([chosen[t][0] for t in cfg.targets])
-    tested = rollout_schedules(ck, physics, cfg.seed, schedules, test, cfg.every)
+    tested = rollout_schedules(ck, physics, cfg.seed, schedules, test, cfg.every, zero)
     free = _free_success(ck, cfg, physics)
     hits = tested[_reached_any(tested, cfg.targets)].groupby("schedule").episode.first()
     shown = dict(zip(hits.index, schedule_paths(ck, physics, cfg.seed, schedules[hits.index.to_numpy()],
-                                                 hits.to_numpy(), cfg.every), strict=True)) if len(hits) else {}
+                                                 hits.to_numpy(), cfg.every, zero), strict=True)
+             ) if len(hits) else {}
     rows = []
     for i, target in enumerate(cfg.targets):
         mine = tested[tested.schedule == i]
@@ -163,6 +172,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
                      "free_success": free[target],
                      "test_routes": mine.route.value_counts().to_json(), "fit_episodes": len(fit),
                      "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots,
+                     "source_noise": cfg.source_noise,
                      **({"path_episode": int(hits[i]), **shown[i]} if i in shown else NO_PATH)})
     return pd.DataFrame(rows)
 
@@ -186,7 +196,8 @@ def free_baseline(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     n_test = cfg.test_episodes[1] - cfg.test_episodes[0]
     return pd.DataFrame([{"target": t, "schedule": "", "fit_success": np.nan, "test_success": np.nan,
                           "free_success": free[t], "test_routes": "", "fit_episodes": 0, "test_episodes": n_test,
-                          "search": "none", "every": cfg.every, "slots": cfg.slots, **NO_PATH} for t in cfg.targets])
+                          "search": "none", "every": cfg.every, "slots": cfg.slots, "source_noise": "stream",
+                          **NO_PATH} for t in cfg.targets])
 
 
 def _cem(ck: Checkpoint, cfg: ControlConfig, physics, fit: np.ndarray, K: int) -> dict:
@@ -199,7 +210,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, physics, fit: np.ndarray, K: int) -
             cdf = np.cumsum(probs[target], axis=1)
             drawn.append(np.minimum((u[:, :, None] > cdf[None]).sum(-1), K - 1))
         population = np.concatenate(drawn)
-        outcomes = rollout_schedules(ck, physics, cfg.seed, population, fit, cfg.every)
+        outcomes = rollout_schedules(ck, physics, cfg.seed, population, fit, cfg.every, cfg.source_noise == "zero")
         for ti, target in enumerate(cfg.targets):
             ids = np.arange(ti * cfg.population, (ti + 1) * cfg.population)
             rate = _reached(outcomes, target).groupby(outcomes.schedule).mean().reindex(ids).to_numpy()

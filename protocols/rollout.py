@@ -49,6 +49,8 @@ class HandleSchedule(Protocol):
     observations: (n, obs_history, obs_dim) raw observation histories of all n batch rows;
     call_index: (n,) each row's policy-call counter; live: (n,) bool, the rows that make a
     policy call now. Returns (n,) int handles (read at the live rows), -1 = sample freely.
+    A schedule whose `zero_noise` is true takes the forced handle's mean at the calls it forces
+    (source noise 0), so those calls draw nothing from the streams.
     """
 
     def __call__(self, observations: np.ndarray, call_index: np.ndarray, live: np.ndarray) -> np.ndarray: ...
@@ -60,6 +62,7 @@ class OpenLoopSchedule:
     calls past the array's end sample freely."""
 
     handles: np.ndarray  # (calls, rows) int
+    zero_noise: bool = False  # forced calls take the handle's mean (source noise 0)
 
     def __call__(self, observations, call_index, live):
         inside = call_index < self.handles.shape[0]
@@ -182,6 +185,8 @@ class Rollouts:
                 raise ValueError(f"a handle schedule must return handles in [-1, {policy.n_handles})")
             if not policy.has_handles and (chosen >= 0).any():
                 raise ValueError("this policy has no handles to schedule")
+            if getattr(schedule, "zero_noise", False):
+                eps[chosen >= 0] = 0.0
             chosen = torch.from_numpy(chosen)
             forced = chosen if forced is None else torch.where(forced >= 0, forced, chosen)
         obs = ck.obs_norm.encode(state.history[rows].reshape(len(rows), -1))

@@ -629,6 +629,9 @@ def control(
     elites: Annotated[int, typer.Option(help="cem: elites per iteration.")] = 6,
     iterations: Annotated[int, typer.Option(help="cem: iterations.")] = 4,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
+    source_noise: Annotated[str, typer.Option(
+        help="stream (scheduled calls draw their source noise, as free sampling) | zero (they take the forced "
+             "handle's mean: a fully scheduled rollout is the same on every stream).")] = "stream",
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -639,6 +642,7 @@ def control(
         from protocols.control import (
             MIN_TEST_EPISODES,
             SEARCHES,
+            SOURCE_NOISE,
             ControlConfig,
             free_baseline,
             parse_range,
@@ -652,6 +656,10 @@ def control(
             raise ConfigError("--every must lie in [1, 250] and --slots in [1, 50]")
         if search is not None and search not in (*SEARCHES, "ppo"):
             raise ConfigError(f"--search must be one of {', '.join(SEARCHES)}, ppo, got '{search}'")
+        if source_noise not in SOURCE_NOISE:
+            raise ConfigError(f"--source-noise must be one of {', '.join(SOURCE_NOISE)}, got '{source_noise}'")
+        if source_noise == "zero" and search == "ppo":
+            raise ConfigError("--source-noise zero is for the open-loop searches (exhaustive, cem)")
         if warm_start not in SEARCHES:
             raise ConfigError(f"--warm-start must be one of {', '.join(SEARCHES)}, got '{warm_start}'")
         if not (1 <= ppo_envs <= 4096 and ppo_envs <= ppo_steps <= 10_000_000):
@@ -674,7 +682,7 @@ def control(
         cfg = ControlConfig(targets=route_list, every=every, slots=slots,
                             search=warm_start if search == "ppo" else search or "exhaustive",
                             fit_episodes=fit, test_episodes=test, population=population, elites=elites,
-                            iterations=iterations, seed=eval_seed)
+                            iterations=iterations, seed=eval_seed, source_noise=source_noise)
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
             out = _output_dir(out, "--out")
@@ -697,6 +705,7 @@ def control(
         # one table per search and schedule shape, so runs of another kind never overwrite the default's
         tag += "" if search in (None, "exhaustive") else f"-{search}"
         tag += ("" if every == 5 else f"-every{every}") + ("" if slots == 4 else f"-slots{slots}")
+        tag += "" if source_noise == "stream" else f"-noise-{source_noise}"
         target = write_table(table, out / f"avoiding_control-{tag}.parquet", "avoiding_control", ck.cfg.to_dict(),
                              extra)
     except _known_errors() as exc:
@@ -751,6 +760,9 @@ def sweep(
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0,1,2",
     preset: Annotated[str | None, typer.Option(help="paper | cpu.")] = None,
     set_: Annotated[list[str], typer.Option("--set", help="Training override for every job, repeatable.")] = [],
+    vary: Annotated[list[str], typer.Option(
+        "--vary", help="KEY=V1,V2,...: one job set per value, each changing only KEY from the base preset (runs and "
+                       "tables in RUNS/KEY=V and RESULTS/KEY=V); repeatable, one key at a time.")] = [],
     episodes: Annotated[int | None, typer.Option(
         help="avoiding / pusht: rollouts per deployment (default 480 / 50).")] = None,
     trajectory_seeds: Annotated[str, typer.Option(
@@ -773,7 +785,7 @@ def sweep(
     """Train + deploy (+ intervene) every method x seed; reruns resume (finished steps are skipped)."""
     try:
         from slfm_cli.core.config import METHODS, ConfigError, check_seed
-        from slfm_cli.sweep import SweepJob
+        from slfm_cli.sweep import SweepJob, parse_vary
         from slfm_cli.sweep import sweep as run_sweep
 
         def names_of(text: str) -> list[str]:
@@ -801,14 +813,22 @@ def sweep(
             raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
         if workers > 1024 or threads > 1024:  # a process pool starts its workers up front
             raise ConfigError("--workers and --threads must lie in [1, 1024]")
-        _check_sweep_configs(task, names, seed_list[0], preset, [*set_, f"train.threads={threads}"])
+        changes = parse_vary(vary)
+        fixed = {item.partition("=")[0].strip() for item in set_}
+        both = sorted({c.partition("=")[0] for c in changes} & fixed)
+        if both:
+            raise ConfigError(f"--vary and --set both name {', '.join(both)}")
+        for change in changes or [None]:  # every job's config, before any job starts
+            _check_sweep_configs(task, names, seed_list[0], preset,
+                                 [*set_, f"train.threads={threads}", *([change] if change else [])])
         _check_sweep_protocol(task, intervene_states, intervene_window, intervene_depths,
                               intervene_entropy_threshold)
         runs, results = _output_dir(runs, "--runs"), _output_dir(results, "--results")
-        jobs = [SweepJob(task, m, s, runs, results, preset, tuple(set_), episodes, s in with_steps,
+        where = [(runs / c, _output_dir(results / c, "--results"), (c,)) for c in changes] or [(runs, results, ())]
+        jobs = [SweepJob(task, m, s, r, t, preset, (*set_, *change), episodes, s in with_steps,
                          intervene_states if m in protocol else 0, intervene_window, intervene_depths,
                          intervene_entropy_threshold, threads, data)
-                for m in names for s in seed_list]
+                for r, t, change in where for m in names for s in seed_list]
         codes = run_sweep(jobs, workers, address, cpus_per_job)
     except _known_errors() as exc:
         _fail(str(exc))
@@ -818,7 +838,7 @@ def sweep(
     if failed:
         raise typer.Exit(code=1)
     if report_:
-        report([results], None)
+        report([t for _, t, _ in where], results)
 
 
 @app.command()

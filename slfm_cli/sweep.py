@@ -84,6 +84,27 @@ class SweepJob:
         return out
 
 
+def parse_vary(items: list[str]) -> list[str]:
+    """`--vary KEY=V1,V2,...` items -> one `KEY=V` override per value, in order (each a job's one change).
+
+    A key may be varied once; values are read as `--set` reads them. Whether the key and values are
+    valid is checked by building every job's config before any job runs."""
+    out, keys = [], set()
+    for item in items:
+        key, sep, values = item.partition("=")
+        key = key.strip()
+        if not sep or "." not in key or not values.strip():
+            raise ConfigError(f"--vary expects section.key=V1,V2,..., got '{item}'")
+        if key in keys:
+            raise ConfigError(f"--vary names {key} twice")
+        keys.add(key)
+        parts = [v.strip() for v in values.split(",")]
+        if any(not v for v in parts) or len(set(parts)) != len(parts):
+            raise ConfigError(f"--vary {key}: values must be distinct and non-empty, got '{values}'")
+        out += [f"{key}={v}" for v in parts]
+    return out
+
+
 RECORDS = ".sweep"  # inside the results folder: what made each table
 
 

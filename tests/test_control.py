@@ -150,13 +150,14 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
     from slfm_cli.report.control import control_section
 
     rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": list(ALL_ROUTES),
-                         "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": 1.0,
+                         "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": [1.0] * 23 + [0.4],
                          "free_success": np.linspace(0.2, 0.0, 24), "backend": "d3il", "l3_radius": 0.025,
-                         "preset": "cpu", "slots": 4, "every": 5})
+                         "preset": "cpu", "slots": 4, "every": 5, "source_noise": "stream"})
     text = control_section(rows, Path("unused"))
     line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
     # 22 of 24 reached; the two failures are the least frequent free routes, so breadth 10 and 15 are full
-    assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line and "| 4 x 5 |" in line
+    assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line and "| 4 x 5 | stream |" in line
+    assert "| 22/24 | 23/24 |" in line  # in-sample: the fit streams' success at the same bar
     assert "control_routes.png" not in text  # tables without paths draw no figure
 
 
@@ -168,7 +169,7 @@ def test_control_report_draws_one_path_per_reached_route(tmp_path):
                          "schedule": ["0123", "3210"], "test_success": [0.5, 0.0], "fit_success": 1.0,
                          "free_success": 0.1, "backend": "d3il", "l3_radius": 0.025, "preset": "cpu",
                          "slots": 4, "every": 5, "path": [path, None], "path_handle": [[0] * 5 + [1] * 5, None],
-                         "path_decisions": [[0, 5], None]})
+                         "path_decisions": [[0, 5], None], "source_noise": "stream"})
     text = control_section(rows, tmp_path)
     assert (tmp_path / "control_routes.png").stat().st_size > 0
     assert "(1 of 2 targets)" in text
@@ -177,7 +178,8 @@ def test_control_report_draws_one_path_per_reached_route(tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["--targets", "013,9xx"], "unknown route"), (["--every", "0"], "--every"),
     (["--fit-episodes", "0-40", "--test-episodes", "30-70"], "overlap"), (["--search", "bfs"], "--search"),
-    (["--elites", "9", "--population", "4"], "--elites")])
+    (["--elites", "9", "--population", "4"], "--elites"), (["--source-noise", "half"], "--source-noise"),
+    (["--search", "ppo", "--source-noise", "zero"], "open-loop searches")])
 def test_cli_control_errors(runs, tmp_path, args, needle):
     from cli_errors import single_error
     from typer.testing import CliRunner
@@ -215,10 +217,34 @@ def test_control_figure_shows_one_whole_run_even_when_another_setting_comes_firs
 
     path = np.stack([np.full(3, 0.5), np.linspace(-0.28, 0.4, 3)], axis=1).reshape(-1).tolist()
     common = {"search": "exhaustive", "test_success": 0.5, "fit_success": 1.0, "free_success": 0.1, "slots": 4,
-              "every": 5, "l3_radius": 0.025, "preset": "cpu", "path_handle": [[0, 1]], "path_decisions": [[0]]}
+              "every": 5, "l3_radius": 0.025, "preset": "cpu", "path_handle": [[0, 1]], "path_decisions": [[0]],
+              "source_noise": "stream"}
     rows = pd.concat([pd.DataFrame({**common, "method": "z-field", "seed": 0, "backend": "pointmass",
                                     "target": "012", "schedule": "0", "path": [path]}),
                       pd.DataFrame({**common, "method": "slfm", "seed": 0, "backend": "d3il",
                                     "target": "101", "schedule": "1", "path": [path]})], ignore_index=True)
     text = control_section(rows, tmp_path)
-    assert "for SL-FM seed 0 (preset `cpu`, exhaustive search)" in text and "(1 of 1 targets)" in text
+    assert "for SL-FM seed 0 (preset `cpu`, exhaustive search, source noise stream)" in text
+    assert "(1 of 1 targets)" in text
+
+
+def test_zero_source_noise_makes_a_fully_scheduled_rollout_the_same_on_every_stream(cks, physics):
+    """The handle's mean at every scheduled call: nothing is drawn, so two streams give one rollout."""
+    whole = np.array([[0, 1, 2, 3] * 13], dtype=np.int64)  # 52 slots x 5 calls: past any episode's end
+    streams = np.array([0, 7])
+    zero = schedule_paths(cks["slfm"], physics, 0, np.repeat(whole, 2, axis=0), streams, 5, zero_noise=True)
+    assert zero[0]["path"] == zero[1]["path"] and zero[0]["path_handle"] == zero[1]["path_handle"]
+    drawn = schedule_paths(cks["slfm"], physics, 0, np.repeat(whole, 2, axis=0), streams, 5)
+    assert drawn[0]["path"] != drawn[1]["path"]  # the same schedule on the streams' noise differs
+    outcomes = rollout_schedules(cks["slfm"], physics, 0, whole, streams, 5, zero_noise=True)
+    assert outcomes.route.nunique() == 1 and outcomes.success.nunique() == 1
+
+
+def test_with_zero_source_noise_the_in_sample_score_is_the_held_out_score(cks, physics):
+    cfg = ControlConfig(targets=("012", "101", "123"), slots=52, every=5, search="cem", population=4, elites=2,
+                        iterations=1, fit_episodes=(0, 1), test_episodes=(1000, 1032), source_noise="zero")
+    table = control(cks["slfm"], cfg, physics)
+    assert (table.fit_success == table.test_success).all() and (table.source_noise == "zero").all()
+    assert set(table.test_success) <= {0.0, 1.0}  # one deterministic rollout per schedule
+    with pytest.raises(ConfigError, match="--source-noise"):
+        control(cks["slfm"], ControlConfig(targets=("012",), source_noise="small"), physics)

@@ -6,12 +6,10 @@ helpers in `common`, the reading of the tables in `loading`; `build_report` is t
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from ..core.tables import atomic_path
 from .avoiding import avoiding_section
-from .common import GROUP
+from .common import GROUP, write_text
 from .control import control_section
 from .crossing import crossing_section
 from .loading import collect
@@ -20,6 +18,7 @@ from .protocol import intervention_section
 from .provenance import provenance_section
 from .pusht import pusht_intervention_section, pusht_section
 from .scorecard import scorecard_section
+from .sensitivity import sensitivity_section
 from .sources import sources_section
 
 __all__ = ["build_report", "collect"]
@@ -37,6 +36,8 @@ def build_report(dirs: list[Path], out: Path) -> str:
         sections.append(mi_section(derived["mi"], out))
     if "avoiding_interventions" in tables:
         sections.append(intervention_section(tables["avoiding_interventions"], out))
+    if "avoiding_episodes" in tables:
+        sections.append(sensitivity_section(tables["avoiding_episodes"], tables.get("avoiding_interventions"), out))
     if "avoiding_sources" in tables:
         sections.append(sources_section(tables["avoiding_sources"], tables.get("avoiding_interventions"), GROUP,
                                         "D3IL Avoiding", out))
@@ -51,11 +52,5 @@ def build_report(dirs: list[Path], out: Path) -> str:
     sections.append(scorecard_section({**tables, **derived}, out))
     sections.append(provenance_section(tables))
     text = "\n\n".join(s for s in sections if s).strip() + "\n"
-    target = out / "report.md"
-    tmp = atomic_path(target)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text(out / "report.md", text)
     return text

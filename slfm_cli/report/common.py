@@ -88,3 +88,13 @@ def save_figure(fig, target: Path, rect: tuple[float, float, float, float] | Non
     finally:
         tmp.unlink(missing_ok=True)
         plt.close(fig)
+
+
+def write_text(target: Path, text: str) -> None:
+    """Write a report file atomically (a temporary sibling, then renamed)."""
+    tmp = atomic_path(target)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -21,34 +21,45 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
              f"test streams. *Reached*: targets whose held-out route-and-task success is at least {REACHED}; "
              "*Test success*: mean over targets of the held-out success rate; *Free*: the same rate for free "
              "sampling. Breadth: the first N targets in order of their free-sampling frequency (most frequent "
-             "first), beside the paper's selector (100% over 10 routes, 93.3% over 15, 91.7% over 24).", ""]
+             "first), beside the paper's selector (100% over 10 routes, 93.3% over 15, 91.7% over 24). "
+             "*Reached (in-sample)*: targets whose success on the fit streams the schedule was chosen on is at "
+             "least the same bar (the paper's fixed-start form scores where it chooses). *Source noise*: "
+             "`stream`, the scheduled calls draw their source noise as free sampling does; `zero`, they take the "
+             "forced handle's mean, so a fully scheduled rollout is the same on every stream.", ""]
     for (backend, radius, preset), block in rows.groupby(GROUP, sort=False):
         lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`", "",
-                  "| Method | Search | Slots x calls | Seeds | Targets | Reached (held-out) | Test success "
-                  "| Fit success | Free | Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |", "|" + "---|" * 10]
-        for (method, search, slots, every), g in block.groupby(["method", "search", "slots", "every"]):
+                  "| Method | Search | Slots x calls | Source noise | Seeds | Targets | Reached (held-out) "
+                  "| Reached (in-sample) | Test success | Fit success | Free "
+                  "| Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |", "|" + "---|" * 12]
+        for (method, search, slots, every, noise), g in block.groupby(["method", "search", "slots", "every",
+                                                                        "source_noise"]):
             per_seed = []
             for _, s in g.groupby("seed"):
                 order = s.sort_values("free_success", ascending=False, kind="stable")
                 reached = order.test_success >= REACHED
-                per_seed.append({"reached": reached.sum(), "targets": len(s), "test": s.test_success.mean(),
+                per_seed.append({"reached": reached.sum(), "in_sample": (s.fit_success >= REACHED).sum(),
+                                 "targets": len(s), "test": s.test_success.mean(),
                                  "fit": s.fit_success.mean(), "free": s.free_success.mean(),
                                  **{n: reached.iloc[:n].mean() if len(s) >= n else np.nan for n in PAPER_BREADTH}})
             p = pd.DataFrame(per_seed)
             breadth = " / ".join("—" if p[n].isna().all() else f"{p[n].mean():.3f}" for n in PAPER_BREADTH)
-            reached_cell = ", ".join(f"{int(r)}/{int(t)}" for r, t in zip(p.reached, p.targets, strict=True))
+            reached_cell, in_sample_cell = (", ".join(f"{int(r)}/{int(t)}" for r, t in zip(p[c], p.targets,
+                                                                                         strict=True))
+                                            for c in ("reached", "in_sample"))
             fmt = lambda v: "—" if np.isnan(v) else f"{v:.3f}"  # noqa: E731
-            lines.append(f"| {LABELS.get(method, method)} | {search} | {slots} x {every} | {len(p)} | "
-                         f"{int(p.targets.max())} | "
-                         f"{reached_cell if search != 'none' else '—'} | {fmt(p.test.mean())} | {fmt(p.fit.mean())} "
-                         f"| {fmt(p.free.mean())} | {breadth if search != 'none' else '—'} |")
+            searched = search != "none"
+            lines.append(f"| {LABELS.get(method, method)} | {search} | {slots} x {every} | {noise} | {len(p)} | "
+                         f"{int(p.targets.max())} | {reached_cell if searched else '—'} | "
+                         f"{in_sample_cell if searched else '—'} | {fmt(p.test.mean())} | {fmt(p.fit.mean())} "
+                         f"| {fmt(p.free.mean())} | {breadth if searched else '—'} |")
         lines.append("")
     shown = _figure_run(rows)
     if shown is not None:
         route_figure(shown, out / "control_routes.png")
         first = shown.iloc[0]
         lines += [f"`control_routes.png`: for {LABELS.get(first.method, first.method)} seed {first.seed} "
-                  f"(preset `{first.preset}`, {first.search} search), one held-out rollout per target that reached it "
+                  f"(preset `{first.preset}`, {first.search} search, source noise {first.source_noise}), one "
+                  "held-out rollout per target that reached it "
                   f"({int(shown.path.notna().sum())} of {len(shown)} targets), the TCP path coloured by the "
                   "handle active on each step; circles mark the selector's decisions, grey panels the targets "
                   "no held-out stream reached.", ""]
@@ -63,7 +74,7 @@ def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
     with_paths = rows[rows.path.notna()]
     if with_paths.empty:
         return None
-    run_keys = [*GROUP, "method", "seed", "search", "slots", "every"]
+    run_keys = [*GROUP, "method", "seed", "search", "slots", "every", "source_noise"]
     keys = with_paths.groupby(run_keys, sort=False).size().reset_index(name="n")
     keys["not_slfm"] = keys.method != "slfm"
     best = keys.sort_values(["not_slfm", "seed", "n"], ascending=[True, True, False], kind="stable").iloc[0]

@@ -61,7 +61,7 @@ ROW_KEYS = {
     "avoiding_steps": ("method", "seed", "eval_seed", "episode", "step"),
     "avoiding_interventions": ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"),
     "avoiding_sources": ("method", "seed", "state", "handle_a", "handle_b"),
-    "avoiding_control": ("method", "seed", "search", "slots", "every", "target"),
+    "avoiding_control": ("method", "seed", "search", "slots", "every", "source_noise", "target"),
     "crossing_samples": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample"),
     "crossing_paths": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample", "step"),
     "pusht_episodes": ("method", "seed", "eval_seed", "episode"),
@@ -118,6 +118,8 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
                 df = _label_avoiding_rows(df, meta, path)
             elif kind.startswith("pusht_"):
                 df = _label_pusht_rows(df, meta, path)
+            if kind == "avoiding_control" and "source_noise" not in df.columns:
+                df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
             df = _provenance_labels(df, meta)
             found.setdefault(kind, []).append(_Table(path, kind, df, meta, _row_keys(kind, df, meta)))
     if not found:

@@ -18,7 +18,6 @@ per-unit values; a t-interval over seeds for per-seed statistics (route entropy)
 from __future__ import annotations
 
 import math
-import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core.tables import TableError, atomic_path
-from .common import two_level_bootstrap
+from ..core.tables import TableError
+from .common import two_level_bootstrap, write_text
 
 CLAIMS_FILE = Path(__file__).with_name("claims.toml")
 AVOIDING_SETTINGS = (("d3il", "paper"), ("d3il", "cpu"))  # the point mass stands in only where these are empty
@@ -146,18 +145,22 @@ def _avoiding_settings(df: pd.DataFrame, methods: list[str]) -> list[tuple[str, 
 
 
 # --- measures ---------------------------------------------------------------------------------------------
+def _rate(claim: Claim, label: str, g: pd.DataFrame, metric: str, unit: str) -> Measured:
+    """A value claim on the mean of per-unit values (episodes, pairs): two-level bootstrap interval."""
+    lo, hi, _ = bootstrap_interval(g[metric].to_numpy(float), g.seed.to_numpy(), g[unit].to_numpy(),
+                                   f"scorecard/{claim.id}/{label}")
+    per_seed = g.groupby("seed")[metric].mean().to_numpy()
+    mean = float(g[metric].mean())
+    return Measured(label, mean, _spread_text(per_seed, (lo, hi)), value_verdict(claim.paper, (lo, hi), mean))
+
+
 def _success(tables, claim: Claim) -> list[Measured]:
     episodes = tables.get("avoiding_episodes")
     if episodes is None:
         return []
     out = []
     for label, rows in _avoiding_settings(episodes, [claim.params["method"]]):
-        g = rows[rows.method == claim.params["method"]]
-        lo, hi, _ = bootstrap_interval(g.success.to_numpy(float), g.seed.to_numpy(), g.episode.to_numpy(),
-                                       f"scorecard/{claim.id}/{label}")
-        per_seed = g.groupby("seed").success.mean().to_numpy()
-        mean = g.success.mean()
-        out.append(Measured(label, mean, _spread_text(per_seed, (lo, hi)), value_verdict(claim.paper, (lo, hi), mean)))
+        out.append(_rate(claim, label, rows[rows.method == claim.params["method"]], "success", "episode"))
     return out
 
 
@@ -215,12 +218,7 @@ def _pusht_rows(tables, methods: list[str]) -> list[tuple[str, pd.DataFrame]]:
 def _coverage(tables, claim: Claim) -> list[Measured]:
     out = []
     for label, rows in _pusht_rows(tables, [claim.params["method"]]):
-        g = rows[rows.method == claim.params["method"]]
-        lo, hi, _ = bootstrap_interval(g.max_coverage.to_numpy(float), g.seed.to_numpy(), g.episode.to_numpy(),
-                                       f"scorecard/{claim.id}/{label}")
-        per_seed = g.groupby("seed").max_coverage.mean().to_numpy()
-        out.append(Measured(label, g.max_coverage.mean(), _spread_text(per_seed, (lo, hi)),
-                            value_verdict(claim.paper, (lo, hi), g.max_coverage.mean())))
+        out.append(_rate(claim, label, rows[rows.method == claim.params["method"]], "max_coverage", "episode"))
     return out
 
 
@@ -257,13 +255,8 @@ def _intervention(tables, claim: Claim) -> list[Measured]:
     out = []
     for label, rows in _protocol_pairs(tables, [p["method"]]):
         g = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
-        if g.empty:
-            continue
-        lo, hi, _ = bootstrap_interval(g[p["metric"]].to_numpy(float), g.seed.to_numpy(), g.state_id.to_numpy(),
-                                       f"scorecard/{claim.id}/{label}")
-        per_seed = g.groupby("seed")[p["metric"]].mean().to_numpy()
-        out.append(Measured(label, g[p["metric"]].mean(), _spread_text(per_seed, (lo, hi)),
-                            value_verdict(claim.paper, (lo, hi), g[p["metric"]].mean())))
+        if not g.empty:
+            out.append(_rate(claim, label, g, p["metric"], "state_id"))
     return out
 
 
@@ -491,12 +484,6 @@ def scorecard_section(tables: dict[str, pd.DataFrame], out: Path) -> str:
              f"{rows[rows.verdict.str.startswith('not measured')].claim.nunique()} claims not measured "
              "(listed with their reasons in `reproduction.md`)."]
     text = "\n".join(["# Reproduction scorecard", "", *intro, "", *_table(rows)]) + "\n"
-    target = out / "reproduction.md"
-    tmp = atomic_path(target)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text(out / "reproduction.md", text)
     return "\n".join(["## Reproduction scorecard", "", *intro, "", *_table(measured)])
 

@@ -1,0 +1,54 @@
+"""The sensitivity section: one varied key per panel, the base preset's value among the points."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from slfm_cli.report.sensitivity import base_value, sensitivity_points, sensitivity_section, single_change
+
+
+def episodes(preset: str, rate: float, seeds=(0, 1)) -> pd.DataFrame:
+    n = 20
+    return pd.concat([pd.DataFrame({"method": "slfm", "seed": s, "episode": np.arange(n),
+                                    "success": np.arange(n) < rate * n, "collision": False, "steps": 80,
+                                    "route": ["000", "111"] * (n // 2)}) for s in seeds]).assign(
+        backend="d3il", l3_radius=0.025, preset=preset)
+
+
+def pairs(method: str, kind: str, preset: str, changed: float, rule: str) -> pd.DataFrame:
+    n = 20
+    return pd.DataFrame([{"method": method, "seed": s, "state_id": i, "decision_rule": rule, "decision_depth": 0.0,
+                          "decision_step": 20, "intervention": kind, "handle_a": 0, "handle_b": 1, "route_a": "000",
+                          "route_b": "012" if i < changed * n else "000", "success_a": True, "success_b": True,
+                          "future_sep_m": 0.1, "entropy_threshold": 0.0, "min_prefix_calls": 0, "window": 5,
+                          "backend": "d3il", "l3_radius": 0.025, "preset": preset} for s in (0, 1) for i in range(n)])
+
+
+def test_single_change_and_the_base_value():
+    assert single_change("cpu + model.sigma_min=0.1") == ("cpu", "model.sigma_min", "0.1")
+    assert single_change("cpu") is None and single_change("cpu + a.b=1, c.d=2") is None
+    assert base_value("cpu", "model.sigma_min") == "0.5" and base_value("paper", "model.n_handles") == "4"
+
+
+def test_points_hold_every_value_with_its_contrast_against_the_base_fm(tmp_path):
+    eps = pd.concat([episodes("cpu", 0.8), episodes("cpu + model.sigma_min=0.1", 0.9),
+                     episodes("cpu + model.sigma_min=0.25", 0.5, seeds=(0,))])
+    iv = pd.concat([pairs("slfm", "change_handle", "cpu", 0.5, r) for r in ("depth>=-0.15", "depth>=0.03")]
+                   + [pairs("slfm", "change_handle", "cpu + model.sigma_min=0.1", 0.9, "depth>=-0.15")]
+                   + [pairs("fm", "noise_resample", "cpu", 0.5, r) for r in ("depth>=-0.15", "depth>=0.03")])
+    points = sensitivity_points(eps, iv)
+    assert points.value.tolist() == ["0.1", "0.25", "0.5"] and points.key.unique().tolist() == ["model.sigma_min"]
+    by = points.set_index("value")
+    assert by.loc["0.1", "success"] == 0.9 and by.loc["0.25", "seeds"] == 1 and by.loc["0.5", "preset"] == "cpu"
+    assert np.isclose(by.loc["0.1", "depth>=-0.15"], 0.4) and np.isclose(by.loc["0.5", "depth>=0.03"], 0.0)
+    assert np.isnan(by.loc["0.1", "depth>=0.03"])  # no SL-FM rows at that depth for the varied setting
+    text = sensitivity_section(eps, iv, tmp_path)
+    assert "| d3il | `model.sigma_min` | 0.5 (base) | 2 |" in text and "0.500 (one seed)" in text
+    assert (tmp_path / "sensitivity.png").stat().st_size > 0
+
+
+def test_no_section_without_a_varied_setting(tmp_path):
+    assert sensitivity_section(episodes("cpu", 0.8), None, tmp_path) == ""
+    assert sensitivity_section(episodes("cpu", 0.8).assign(method="fm"), None, tmp_path) == ""  # no SL-FM rows
+    assert not (tmp_path / "sensitivity.png").exists()

@@ -1,0 +1,73 @@
+"""`slfm sweep --vary`: one setting changed per job from the base preset, checked before any job runs."""
+
+from __future__ import annotations
+
+import pytest
+from cli_errors import single_error
+from typer.testing import CliRunner
+
+from slfm_cli.cli import app
+from slfm_cli.core.config import ConfigError
+from slfm_cli.sweep import parse_vary
+
+runner = CliRunner()
+
+
+def test_parse_vary_gives_one_override_per_value():
+    assert parse_vary(["model.n_handles=2,4,8", "loss.alpha=0, 0.1"]) == [
+        "model.n_handles=2", "model.n_handles=4", "model.n_handles=8", "loss.alpha=0", "loss.alpha=0.1"]
+    assert parse_vary([]) == []
+
+
+@pytest.mark.parametrize(("items", "needle"), [
+    (["n_handles=2,4"], "section.key"), (["model.n_handles"], "section.key"), (["model.n_handles="], "section.key"),
+    (["model.n_handles=2,,4"], "distinct and non-empty"), (["model.n_handles=2,2"], "distinct"),
+    (["model.n_handles=2", "model.n_handles=4"], "twice"),
+])
+def test_parse_vary_refuses(items, needle):
+    with pytest.raises(ConfigError, match=needle):
+        parse_vary(items)
+
+
+@pytest.fixture
+def captured(monkeypatch):
+    jobs = []
+
+    def fake_sweep(given, workers=2, address=None, cpus_per_job=1.0):
+        jobs.extend(given)
+        return {str(job.run_dir): [0] for job in given}
+
+    monkeypatch.setattr("slfm_cli.sweep.sweep", fake_sweep)
+    return jobs
+
+
+def sweep(tmp_path, *args):
+    return runner.invoke(app, ["sweep", "--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
+                               "--methods", "slfm", "--seeds", "0,1", "--preset", "cpu", "--no-report", *args])
+
+
+def test_every_job_changes_one_setting_from_the_base_preset(tmp_path, captured):
+    result = sweep(tmp_path, "--set", "env.backend=pointmass", "--vary", "model.n_handles=2,8", "--vary",
+                   "loss.alpha=0,0.1")
+    assert result.exit_code == 0, result.output
+    assert len(captured) == 4 * 2  # four values x two seeds
+    settings = {}
+    for job in captured:
+        varied = [item for item in job.overrides if item != "env.backend=pointmass"]
+        assert len(varied) == 1 and job.preset == "cpu" and "env.backend=pointmass" in job.overrides
+        assert job.run_dir == tmp_path / "runs" / varied[0] / f"slfm-s{job.seed}"
+        assert job.results == tmp_path / "res" / varied[0]
+        settings.setdefault(varied[0], set()).add(job.seed)
+    assert settings == {"model.n_handles=2": {0, 1}, "model.n_handles=8": {0, 1}, "loss.alpha=0": {0, 1},
+                        "loss.alpha=0.1": {0, 1}}
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--vary", "model.no_such_key=1,2"], "no_such_key"),
+    (["--vary", "model.n_handles=4,0"], "n_handles"),
+    (["--vary", "loss.alpha=0.1,2"], "alpha"),
+    (["--set", "loss.alpha=0.1", "--vary", "loss.alpha=0,0.5"], "both name loss.alpha"),
+])
+def test_unknown_keys_and_bad_values_are_refused_before_any_job(tmp_path, captured, args, needle):
+    single_error(sweep(tmp_path, *args), needle)
+    assert captured == [] and not (tmp_path / "runs").exists()
