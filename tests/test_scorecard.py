@@ -178,6 +178,7 @@ def test_the_section_lists_measured_claims_and_the_file_every_claim(tmp_path):
     tables = {"avoiding_episodes": episodes("slfm", 0.825)}
     text = scorecard_section(tables, tmp_path)
     assert text.startswith("## Reproduction scorecard") and "SL-FM success on Avoiding" in text
+    assert "Measured here: 2 rows (1 reproduced, 1 lower)" in text  # success 0.825; entropy ln 2 / ln 24
     assert "not measured" not in text.split("\n", 4)[-1].replace("claims not measured", "")
     whole = (tmp_path / "reproduction.md").read_text()
     assert "BeT" in whole and "not measured: D3IL Aligning is not a task of this harness" in whole

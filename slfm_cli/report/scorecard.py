@@ -474,7 +474,7 @@ def scorecard_section(tables: dict[str, pd.DataFrame], out: Path) -> str:
     measured = rows[~rows.verdict.str.startswith("not measured")]
     if measured.empty:
         return ""
-    counts = measured.verdict.str.split(" ").str[0].str.rstrip(":").value_counts()
+    counts = measured.verdict.str.split(r" \(|:", regex=True).str[0].value_counts()  # the verdict, no reason
     summary = ", ".join(f"{n} {v}" for v, n in counts.items())
     intro = ["Each claim of the paper the harness measures, the paper's number beside ours (mean ± s.d. over seeds, "
              "95% interval in brackets: two-level bootstrap for rates, t over seeds for route entropy and the "
