@@ -24,8 +24,6 @@ contact flag (1). A restored row therefore continues bit for bit.
 from __future__ import annotations
 
 import hashlib
-import os
-import stat
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -36,6 +34,7 @@ import numpy as np
 from mujoco import batch as mj_batch
 
 from slfm_cli.core.data import DataError
+from slfm_cli.core.files import FileRefused, read_regular_file
 from tasks.avoiding_scene import BackendStep, obstacle_table
 from tasks.d3il_ik import joint_targets
 
@@ -80,45 +79,32 @@ class ModelFilesError(DataError):
 
 
 MAX_MODEL_FILE_BYTES = 64 * 2**20  # the largest released file (link6v.stl) has about 1 MiB
-_HASH_BLOCK_BYTES = 2**20
 
 
 def _read_model_file(path: Path, digest: str) -> bytes:
     """The bytes of one model file, refused unless it is a regular file of at most MAX_MODEL_FILE_BYTES
-    whose SHA-256 is digest; hashed block by block as it is read, never blocking on a FIFO."""
+    whose SHA-256 is digest; never blocking on a FIFO."""
     fix = "pass --data ROOT holding d3il/models/, or use --set env.backend=pointmass"
     restore = "restore it from ALRhub/d3il environments/d3il/models/"
     try:
-        info = os.stat(path)
-    except FileNotFoundError:
-        raise ModelFilesError(f"D3IL model file missing: {path} ({fix})") from None
-    except OSError as exc:
-        raise ModelFilesError(f"D3IL model file {path} cannot be read ({exc.strerror}); {restore}") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise ModelFilesError(f"D3IL model file {path} is not a regular file; {restore}")
-    if info.st_size > MAX_MODEL_FILE_BYTES:
-        raise ModelFilesError(f"D3IL model file {path} is too large ({info.st_size:,} bytes, more than the "
-                              f"{MAX_MODEL_FILE_BYTES // 2**20} MiB a released file can have); {restore}")
-    sha, blocks = hashlib.sha256(), []
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-        with os.fdopen(fd, "rb") as fh:
-            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):  # replaced between the stat and the open
-                raise ModelFilesError(f"D3IL model file {path} is not a regular file; {restore}")
-            size = 0
-            while block := fh.read(_HASH_BLOCK_BYTES):
-                size += len(block)
-                if size > MAX_MODEL_FILE_BYTES:  # grew after the stat
-                    raise ModelFilesError(f"D3IL model file {path} is too large (more than "
-                                          f"{MAX_MODEL_FILE_BYTES // 2**20} MiB); {restore}")
-                sha.update(block)
-                blocks.append(block)
-    except OSError as exc:
-        raise ModelFilesError(f"D3IL model file {path} cannot be read ({exc.strerror}); {restore}") from None
-    if sha.hexdigest() != digest:
+        data = read_regular_file(path, MAX_MODEL_FILE_BYTES)
+    except FileRefused as why:
+        if why.reason == "missing":
+            raise ModelFilesError(f"D3IL model file missing: {path} ({fix})") from None
+        if why.reason == "not a regular file":
+            raise ModelFilesError(f"D3IL model file {path} is not a regular file; {restore}") from None
+        if why.reason == "too large" and why.size is not None:
+            raise ModelFilesError(f"D3IL model file {path} is too large ({why.size:,} bytes, more than the "
+                                  f"{MAX_MODEL_FILE_BYTES // 2**20} MiB a released file can have); {restore}"
+                                  ) from None
+        if why.reason == "too large":
+            raise ModelFilesError(f"D3IL model file {path} is too large (more than "
+                                  f"{MAX_MODEL_FILE_BYTES // 2**20} MiB); {restore}") from None
+        raise ModelFilesError(f"D3IL model file {path} cannot be read ({why.strerror}); {restore}") from None
+    if hashlib.sha256(data).hexdigest() != digest:
         raise ModelFilesError(f"D3IL model file {path} differs from D3IL's released file (SHA-256 mismatch); "
                               f"{restore}")
-    return b"".join(blocks)
+    return data
 
 
 def read_model_files(models_dir: Path) -> dict[str, bytes]:

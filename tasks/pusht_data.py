@@ -28,14 +28,13 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from slfm_cli.core.data import DataError
+from slfm_cli.core.files import FileRefused, read_regular_file
 from tasks.data_root import resolve_data_root
 
 STORE = Path("pusht") / "pusht_cchi_v7_replay.zarr"
@@ -68,26 +67,17 @@ def _read_file(path: Path, limit: int, what: str) -> bytes | None:
     """The bytes of path if it is a regular file of at most limit bytes, None if it does not exist;
     never blocks on a FIFO and never reads past limit."""
     try:
-        info = os.stat(path)
-    except FileNotFoundError:
-        return None
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read {what} ({exc.strerror})") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise DataError(f"{path}: {what} is not a regular file")
-    if info.st_size > limit:
-        raise DataError(f"{path}: {what} is {info.st_size:,} bytes, more than the {limit:,} it can need")
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise DataError(f"{path}: cannot read {what} ({exc.strerror})") from None
-    with os.fdopen(fd, "rb") as fh:
-        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):  # replaced between the stat and the open
-            raise DataError(f"{path}: {what} is not a regular file")
-        data = fh.read(limit + 1)
-    if len(data) > limit:
-        raise DataError(f"{path}: {what} is more than the {limit:,} bytes it can need")
-    return data
+        return read_regular_file(path, limit)
+    except FileRefused as why:
+        if why.reason == "missing":
+            return None
+        if why.reason == "not a regular file":
+            raise DataError(f"{path}: {what} is not a regular file") from None
+        if why.reason == "too large" and why.size is not None:
+            raise DataError(f"{path}: {what} is {why.size:,} bytes, more than the {limit:,} it can need") from None
+        if why.reason == "too large":
+            raise DataError(f"{path}: {what} is more than the {limit:,} bytes it can need") from None
+        raise DataError(f"{path}: cannot read {what} ({why.strerror})") from None
 
 
 def _read_json(path: Path, what: str) -> dict | None:

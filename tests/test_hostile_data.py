@@ -12,11 +12,11 @@ import json
 import logging
 import os
 import shutil
-import threading
 
 import numpy as np
 import pandas as pd
 import pytest
+from blocking import in_thread
 from cli_errors import single_error
 from typer.testing import CliRunner
 
@@ -35,24 +35,8 @@ needs_fifo = pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on t
 SPARSE_BYTES = 256 * 2**20  # far above every bound here, yet small enough if a regression reads it
 
 
-def _in_thread(fn, timeout=20):
-    """(still running after timeout, {"value" or "error": ...}): a blocked read fails the test, not the suite."""
-    box = {}
-
-    def target():
-        try:
-            box["value"] = fn()
-        except BaseException as exc:  # noqa: BLE001 - handed back to the test
-            box["error"] = exc
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(timeout)
-    return thread.is_alive(), box
-
-
 def _refused_without_blocking(fn, fifo, error_type):
-    blocked, box = _in_thread(fn)
+    blocked, box = in_thread(fn)
     if blocked:  # release the reader so the thread ends, then fail
         os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
         pytest.fail(f"reading the FIFO {fifo} blocked")
@@ -141,7 +125,7 @@ def test_a_device_link_in_the_store_is_refused_before_reading(store_root, name, 
     link = store_root / STORE / name
     link.unlink()
     link.symlink_to(device)
-    blocked, box = _in_thread(lambda: load_pusht_demos(store_root / STORE))
+    blocked, box = in_thread(lambda: load_pusht_demos(store_root / STORE))
     assert not blocked, f"reading {device} did not stop"
     assert isinstance(box.get("error"), DataError), box
     assert "not a regular file" in str(box["error"]) and str(link) in str(box["error"])

@@ -8,10 +8,10 @@ import os
 import pickle
 import struct
 import sys
-import threading
 
 import numpy as np
 import pytest
+from blocking import in_thread
 from cli_errors import single_error
 from typer.testing import CliRunner
 
@@ -118,28 +118,13 @@ def test_file_size_is_bounded_before_reading(tmp_path):
     assert str(path) in str(e.value)
 
 
-def _in_thread(fn, timeout=20):
-    box = {}
-
-    def target():
-        try:
-            box["value"] = fn()
-        except BaseException as exc:  # noqa: BLE001 - handed back to the test
-            box["error"] = exc
-
-    thread = threading.Thread(target=target, daemon=True)
-    thread.start()
-    thread.join(timeout)
-    return thread.is_alive(), box
-
-
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no FIFOs on this platform")
 @pytest.mark.parametrize("via", ["load_numpy_pickle", "load_avoiding_demos"])
 def test_fifo_in_place_of_a_data_file_is_refused_without_blocking(tmp_path, via):
     fifo = tmp_path / "env_000_00.pkl"
     os.mkfifo(fifo)
     fn = (lambda: load_numpy_pickle(fifo)) if via == "load_numpy_pickle" else (lambda: load_avoiding_demos(tmp_path))
-    blocked, box = _in_thread(fn)
+    blocked, box = in_thread(fn)
     if blocked:  # release the reader so the thread ends, then fail
         os.close(os.open(fifo, os.O_WRONLY | os.O_NONBLOCK))
         pytest.fail("reading a FIFO blocked")

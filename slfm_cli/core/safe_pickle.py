@@ -34,15 +34,15 @@ from __future__ import annotations
 import codecs
 import io
 import math
-import os
 import pickle
-import stat
 from pathlib import Path
 
 import numpy as np
 import numpy._core.multiarray as _multiarray
 import numpy._core.numeric as _numeric
 import numpy.dtypes as _dtypes
+
+from .files import FileRefused, read_regular_file
 
 MAX_FILE_BYTES = 64 * 2**20
 MAX_OPCODES = 100_000
@@ -273,25 +273,17 @@ NumpyOnlyUnpickler.dispatch = {op: _counted(h) for op, h in NumpyOnlyUnpickler.d
 def _read_bounded(path: Path) -> bytes:
     """The bytes of path if it is a regular file of at most MAX_FILE_BYTES; never blocks on a FIFO."""
     try:
-        info = os.stat(path)
-    except OSError as exc:
-        raise pickle.UnpicklingError(f"cannot read the file ({exc.strerror})") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise UnsafePickleError(f"{path}: not a regular file")
-    if info.st_size > MAX_FILE_BYTES:
-        raise UnsafePickleError(f"{path}: {info.st_size:,} bytes, more than the {MAX_FILE_BYTES // 2**20} MiB "
-                                f"a D3IL episode file may have")
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
-    except OSError as exc:
-        raise pickle.UnpicklingError(f"cannot read the file ({exc.strerror})") from None
-    with os.fdopen(fd, "rb") as fh:
-        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):  # replaced between the stat and the open
-            raise UnsafePickleError(f"{path}: not a regular file")
-        data = fh.read(MAX_FILE_BYTES + 1)
-    if len(data) > MAX_FILE_BYTES:
-        raise UnsafePickleError(f"{path}: more than the {MAX_FILE_BYTES // 2**20} MiB a D3IL episode file may have")
-    return data
+        return read_regular_file(path, MAX_FILE_BYTES)
+    except FileRefused as why:
+        if why.reason == "not a regular file":
+            raise UnsafePickleError(f"{path}: not a regular file") from None
+        if why.reason == "too large" and why.size is not None:
+            raise UnsafePickleError(f"{path}: {why.size:,} bytes, more than the {MAX_FILE_BYTES // 2**20} MiB "
+                                    f"a D3IL episode file may have") from None
+        if why.reason == "too large":
+            raise UnsafePickleError(f"{path}: more than the {MAX_FILE_BYTES // 2**20} MiB a D3IL episode file "
+                                    "may have") from None
+        raise pickle.UnpicklingError(f"cannot read the file ({why.strerror})") from None
 
 
 def _check_tree(obj, source: str) -> None:
