@@ -403,3 +403,19 @@ def test_crossing_video_draws_each_euler_step(tmp_path):
     assert len(frames) == (int(paths.step.max()) + 1) * CROSSING_HOLD
     first, last = frames[0].astype(np.int16), frames[-1].astype(np.int16)
     assert np.abs(first - last).mean() > 1.0  # the paths grow from the sources
+
+
+def test_a_table_made_before_a_config_key_existed_still_matches_its_checkpoint(runs):
+    """A key added later (at its old-behaviour default) is missing from older tables' stored configs."""
+    import json
+
+    from protocols.render import check_table_checkpoint
+    from slfm_cli.core import checkpoint
+
+    ck = checkpoint.load(runs["slfm"][0])
+    stored = json.loads(json.dumps(ck.cfg.to_dict()))
+    del stored["train"]["ema_decay"]
+    check_table_checkpoint(ck, {"config": stored}, Path("t.parquet"))
+    stored["train"]["ema_decay"] = 0.5
+    with pytest.raises(ConfigError, match=r"differs at train.ema_decay"):
+        check_table_checkpoint(ck, {"config": stored}, Path("t.parquet"))

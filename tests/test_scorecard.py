@@ -54,6 +54,11 @@ def test_the_claims_file_covers_the_papers_tables_and_loads_cleanly():
             "mi/digit1-later", "mi/digit2-weaker", "mi/success-small", "crossing/composite/slfm"} <= ids
 
 
+PAPER_CLAIM = '[[claim]]\nid = "p"\nstatement = "s"\nwhere = "w"\nmeasure = "not_run"\n'
+EXTENSION = ('[[claim]]\nid = "e"\nstatement = "s"\nwhere = "w"\nmeasure = "avoiding_success_difference"\n'
+             'extends = "p"\nmethod = "slfm"\nother = "dp"\n{extra}')
+
+
 @pytest.mark.parametrize(("text", "needle"), [
     ('[[claim]]\nid = "a"\nstatement = "s"\nwhere = "w"\nmeasure = "nope"\n', "unknown measure 'nope'"),
     ('[[claim]]\nid = "a"\nstatement = "s"\nwhere = "w"\nmeasure = "avoiding_success"\nmethod = "fm"\n',
@@ -61,6 +66,10 @@ def test_the_claims_file_covers_the_papers_tables_and_loads_cleanly():
     ('[[claim]]\nid = "a"\nstatement = "s"\nwhere = "w"\nmeasure = "not_run"\n' * 2, "appears twice"),
     ('[[claim]]\nstatement = "s"\n', "lacks 'id'"),
     ("claim = [", "cannot read the claims file"),
+    (PAPER_CLAIM + EXTENSION.format(extra='paper = 0.1\n'), "drop its `paper`"),
+    (PAPER_CLAIM + EXTENSION.format(extra='').replace('"p"', '"q"'), "'q', which is not a paper claim"),
+    (PAPER_CLAIM + EXTENSION.format(extra='').replace("avoiding_success_difference", "avoiding_success"),
+     "an extension compares two methods"),
 ])
 def test_a_bad_claims_file_is_one_error(tmp_path, text, needle):
     path = tmp_path / "claims.toml"
@@ -191,6 +200,32 @@ def test_the_section_lists_measured_claims_and_the_file_every_claim(tmp_path):
     assert "not measured" not in text.split("\n", 4)[-1].replace("claims not measured", "")
     whole = (tmp_path / "reproduction.md").read_text()
     assert "BeT" in whole and "not measured: D3IL Aligning is not a task of this harness" in whole
-    assert len([line for line in whole.splitlines() if line.startswith("| ") and "---" not in line]) - 1 == len(
+    header = "| Claim | Where | Paper | Setting | Ours | Verdict |"
+    assert len([line for line in whole.splitlines() if line.startswith("| ") and line != header]) == len(
         score(tables, load_claims()))
     assert scorecard_section({}, tmp_path / "none") == "" and not (tmp_path / "none").exists()
+
+
+def test_extensions_are_scored_apart_from_the_papers_claims(tmp_path):
+    """A contrast applied to Diffusion Policy gets its verdict by the same rules, in its own table and count."""
+    tables = {"avoiding_episodes": pd.concat([episodes("slfm", 0.825), episodes("dp", 0.4)])}
+    claims = load_claims()
+    ext = next(c for c in claims if c.id == "ext/avoiding/order/slfm-dp")
+    assert ext.extends == "avoiding/order/slfm-fm" and ext.paper is None
+    assert verdicts(tables, ext) == ["reproduced"]
+    text = scorecard_section(tables, tmp_path)
+    paper_part, ext_part = text.split("### Beyond the paper")
+    assert "Measured here: 2 rows (1 reproduced, 1 lower)" in paper_part  # the extension is not counted
+    assert "Diffusion Policy" not in paper_part
+    assert "(1 row: 1 reproduced)" in ext_part and "SL-FM succeeds more often than Diffusion Policy" in ext_part
+    assert "## Beyond the paper" in (tmp_path / "reproduction.md").read_text()
+
+
+def test_a_difference_names_the_cpu_kinds_when_its_sides_differ():
+    a = episodes("slfm", 0.9).assign(machine="AMD EPYC (AVX2)")
+    b = episodes("fm", 0.6).assign(machine="Intel Xeon (AVX512)")
+    c = claim("avoiding_success_difference", 0.027, method="slfm", other="fm")
+    ours = score({"avoiding_episodes": pd.concat([a, b])}, [c]).ours.iloc[0]
+    assert ours.endswith("(3 / 3 seeds; made on AMD EPYC (AVX2) / Intel Xeon (AVX512))")
+    same = score({"avoiding_episodes": pd.concat([a, b.assign(machine="AMD EPYC (AVX2)")])}, [c]).ours.iloc[0]
+    assert same.endswith("(3 / 3 seeds)")

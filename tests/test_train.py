@@ -195,3 +195,58 @@ def test_golden_crossing_run(tmp_path):
     h0 = samples[(samples.kind == "forced") & (samples.handle == 0)]
     same = free.handle.to_numpy() == 0
     np.testing.assert_array_equal(free[same][["a_x", "a_y"]].to_numpy(), h0[same][["a_x", "a_y"]].to_numpy())
+
+
+def test_the_moving_average_follows_diffusion_policys_warm_up():
+    assert train_mod.ema_decay_at(0, 0.9999) == train_mod.ema_decay_at(1, 0.9999) == 0.0  # the first updates copy
+    assert train_mod.ema_decay_at(2, 0.9999) == pytest.approx(1 - 2 ** -0.75)
+    assert train_mod.ema_decay_at(10**9, 0.9999) == 0.9999  # capped
+    rising = [train_mod.ema_decay_at(k, 0.9999) for k in range(2, 2000, 97)]
+    assert rising == sorted(rising)
+
+
+def test_update_average_is_the_convex_combination():
+    a, p = torch.nn.Linear(3, 2), torch.nn.Linear(3, 2)
+    before = a.weight.detach().clone()
+    train_mod.update_average(a, p, 0.9)
+    assert torch.allclose(a.weight, 0.9 * before + 0.1 * p.weight)
+    train_mod.update_average(a, p, 0.0)
+    assert torch.equal(a.weight, p.weight)
+
+
+def test_an_averaged_run_deploys_the_average_and_resumes_bit_for_bit(tmp_path):
+    plain = tiny_cfg(train={"epochs": 4, "checkpoint_every": 2})
+    ema = tiny_cfg(train={"epochs": 4, "checkpoint_every": 2, "ema_decay": 0.9})
+    run(plain, tmp_path / "plain")
+    run(ema, tmp_path / "full")
+    state = checkpoint.load_train_state(tmp_path / "full")
+    # the optimizer's weights are the plain run's; the deployed ones are their average, not equal to them
+    assert_same_weights(state["trained_weights"], weights(tmp_path / "plain"))
+    deployed = weights(tmp_path / "full")
+    assert not torch.equal(deployed["field.out.weight"], state["trained_weights"]["field.out.weight"])
+    half = replace(ema, train=replace(ema.train, epochs=2))
+    run(half, tmp_path / "resumed")
+    run(ema, tmp_path / "resumed", resume=True)
+    assert_same_weights(deployed, weights(tmp_path / "resumed"))
+    assert_same_weights(state["trained_weights"], checkpoint.load_train_state(tmp_path / "resumed")["trained_weights"])
+
+
+def test_the_moving_average_cannot_change_mid_run(tmp_path):
+    run(tiny_cfg(train={"epochs": 2}), tmp_path / "plain")
+    with pytest.raises(TrainingError, match="train.ema_decay=0, not 0.9"):
+        run(tiny_cfg(train={"epochs": 4, "ema_decay": 0.9}), tmp_path / "plain", resume=True)
+    with pytest.raises(config.ConfigError, match="train.ema_decay must lie in"):
+        tiny_cfg(train={"ema_decay": 1.0})
+
+
+def test_configs_stored_before_a_key_existed_keep_their_preset():
+    """A stored config that lacks a key added later (at its old-behaviour default) is still its preset."""
+    from tasks.avoiding_task import AvoidingTask
+
+    defaults = AvoidingTask().defaults()
+    stored = config.build("avoiding", "dp", 0, defaults, "cpu").to_dict()
+    assert config.preset_of(stored, defaults) == "cpu"
+    del stored["train"]["ema_decay"]
+    assert config.preset_of(stored, defaults) == "cpu"
+    stored["train"]["ema_decay"] = 0.9999
+    assert config.preset_of(stored, defaults) == "cpu + train.ema_decay=0.9999"

@@ -111,12 +111,15 @@ def run_lock(out_dir: Path):
 
 def save(out_dir: Path, policy: Method, cfg: RunConfig, obs_norm: Normalizer, act_norm: Normalizer,
          epoch: int, optimizer: torch.optim.Optimizer | None = None, extra: dict | None = None,
-         log: pd.DataFrame | None = None, run_id: str | None = None) -> Path:
+         log: pd.DataFrame | None = None, run_id: str | None = None,
+         trained_weights: dict[str, torch.Tensor] | None = None) -> Path:
     """Write the model (and the optimizer state and the training log, when given) as one unit.
 
     A file of the three that this write does not include is removed with the commit, so the
     folder never pairs the new weights with an older train state or log. All three carry
-    `run_id` (a new identity when None).
+    `run_id` (a new identity when None). `policy` holds the weights deployed; when they are a
+    moving average, `trained_weights` (the optimizer's own) go into the train state beside the
+    optimizer, so a resumed run continues from them.
     """
     from safetensors.torch import save_file
 
@@ -132,8 +135,10 @@ def save(out_dir: Path, policy: Method, cfg: RunConfig, obs_norm: Normalizer, ac
         pending.mkdir()
         save_file(tensors, str(pending / MODEL_FILE), metadata={"slfm": json.dumps(meta, sort_keys=True)})
         if optimizer is not None:
-            torch.save({"optimizer": optimizer.state_dict(), "epoch": epoch, "run_id": run_id},
-                       pending / TRAIN_STATE_FILE)
+            state = {"optimizer": optimizer.state_dict(), "epoch": epoch, "run_id": run_id}
+            if trained_weights is not None:
+                state["trained_weights"] = {k: v.detach().cpu().contiguous() for k, v in trained_weights.items()}
+            torch.save(state, pending / TRAIN_STATE_FILE)
         if log is not None:
             write_table(log, pending / LOG_FILE, "train_log", cfg.to_dict(), {"run_id": run_id})
         for name in _MOVE_ORDER:
@@ -414,6 +419,9 @@ def _train_state_problem(state) -> str | None:
         return f"epoch is {epoch!r}, not a non-negative integer"
     if not isinstance(state.get("run_id", ""), str):
         return f"run_id is {state['run_id']!r}, not a string"
+    weights = state.get("trained_weights", {})
+    if not isinstance(weights, dict) or not all(isinstance(v, torch.Tensor) for v in weights.values()):
+        return "trained_weights is not a dict of tensors"
     opt = state["optimizer"]
     if not isinstance(opt, dict) or not isinstance(opt.get("state"), dict) \
             or not isinstance(opt.get("param_groups"), list):

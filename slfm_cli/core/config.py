@@ -132,6 +132,10 @@ class TrainConfig:
     checkpoint_every: int = 100  # epochs
     device: str = "cpu"
     threads: int = 0  # torch intra-op threads; 0 = torch default
+    # 0: deploy the last weights. > 0: deploy an exponential moving average of the weights, its decay
+    # warming up as Diffusion Policy's EMAModel does (1 - (1 + step)^-0.75, power 0.75) and capped here
+    # (DP: 0.9999); the raw weights stay in the train state, so a resumed run continues them exactly.
+    ema_decay: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -248,7 +252,9 @@ def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any], igno
     def values(d):
         return {f"{s}.{k}": v for s in sections for k, v in d.get(s, {}).items() if k not in skipped}
 
-    stored = json.loads(json.dumps(values(config)))
+    # a key the stored config lacks was added after it was made, at a default that keeps the old behaviour
+    defaults = values(json.loads(RunConfig().to_json()))
+    stored = {k: v for k, v in defaults.items() if k.split(".")[0] in config} | json.loads(json.dumps(values(config)))
     nearest = None
     for name in (None, *PRESETS):
         try:
@@ -431,6 +437,7 @@ def validate(cfg: RunConfig) -> None:
         (1 <= data.execute_steps <= data.action_chunk, "data.execute_steps must lie in [1, action_chunk]"),
         (train.epochs >= 1 and train.batch_size >= 1, "train.epochs/batch_size must be >= 1"),
         (train.weight_decay >= 0, "train.weight_decay must be >= 0"),
+        (0 <= train.ema_decay < 1, "train.ema_decay must lie in [0, 1) (0: no moving average)"),
         (train.checkpoint_every >= 1, "train.checkpoint_every must be >= 1"),
         (data.n_samples >= 1 and data.n_demos >= 1, "data.n_samples and data.n_demos must be >= 1"),
         (m.sigma_iso >= 0 and m.sigma_min > 0, "model.sigma_iso must be >= 0 and sigma_min > 0"),

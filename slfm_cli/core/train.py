@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, replace
@@ -48,6 +49,23 @@ def epoch_order(cfg: RunConfig, epoch: int, n: int) -> np.ndarray:
     return np.argsort(rng.uniform(cfg.seed, np.arange(n), epoch, "train/shuffle", 1)[:, 0], kind="stable")
 
 
+def ema_decay_at(update: int, cap: float) -> float:
+    """The moving average's decay at optimizer update `update` (0-based), as Diffusion Policy's EMAModel
+    sets it (inv_gamma 1, power 0.75, no delay): 0 for the first two updates (a copy), then 1 - update^-0.75,
+    capped at `cap`."""
+    if update <= 1:
+        return 0.0
+    return min(cap, 1.0 - update ** -0.75)
+
+
+@torch.no_grad()
+def update_average(average: torch.nn.Module, policy: torch.nn.Module, decay: float) -> None:
+    for a, p in zip(average.parameters(), policy.parameters(), strict=True):
+        a.mul_(decay).add_(p, alpha=1.0 - decay)
+    for a, b in zip(average.buffers(), policy.buffers(), strict=True):
+        a.copy_(b)
+
+
 def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, progress: bool = True,
           obs_dim: int | None = None) -> TrainResult:
     if not np.isfinite(data.obs).all() or not np.isfinite(data.actions).all():
@@ -71,19 +89,22 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     out_dir.mkdir(parents=True, exist_ok=True)
     # one run writes a folder at a time: a second one would interleave its checkpoints with ours
     with checkpoint.run_lock(out_dir):
+        # the deployed weights: the policy itself, or a moving average of it (train.ema_decay > 0)
+        average = copy.deepcopy(policy) if tc.ema_decay > 0 else None
         if resume:
-            start_epoch, log_rows, run_id = _resume_state(cfg, out_dir, policy, optimizer)
+            start_epoch, log_rows, run_id = _resume_state(cfg, out_dir, policy, optimizer, average)
         elif (out_dir / checkpoint.MODEL_FILE).exists():
             raise TrainingError(f"{out_dir} already holds a checkpoint; pass --resume to continue it or choose "
                                 f"another --out")
         else:
             start_epoch, log_rows, run_id = 0, [], checkpoint.new_run_id(cfg)
         return _train_epochs(cfg, policy, optimizer, obs, act, labels, obs_norm, act_norm, out_dir, device,
-                             start_epoch, log_rows, run_id, progress)
+                             start_epoch, log_rows, run_id, progress, average)
 
 
 def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm, act_norm, out_dir: Path, device,
-                  start_epoch: int, log_rows: list[dict], run_id: str, progress: bool) -> TrainResult:
+                  start_epoch: int, log_rows: list[dict], run_id: str, progress: bool,
+                  average: torch.nn.Module | None) -> TrainResult:
     tc = cfg.train
     n = len(obs)
     batch = min(tc.batch_size, n)
@@ -110,6 +131,8 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
                 if tc.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
                 optimizer.step()
+                if average is not None:
+                    update_average(average, policy, ema_decay_at(epoch * steps_per_epoch + i, tc.ema_decay))
                 for k, v in out.parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
             parts_mean = {k: v / steps_per_epoch for k, v in sums.items()}
@@ -120,16 +143,23 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
             if last or (epoch + 1) % tc.checkpoint_every == 0:
                 policy.cpu()
                 # weights, optimizer state and log are written as one unit (see checkpoint.save)
-                checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer,
-                                log=pd.DataFrame(log_rows), run_id=run_id)
+                if average is None:
+                    checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer,
+                                    log=pd.DataFrame(log_rows), run_id=run_id)
+                else:
+                    average.cpu()
+                    checkpoint.save(out_dir, average, cfg, obs_norm, act_norm, epoch + 1, optimizer,
+                                    log=pd.DataFrame(log_rows), run_id=run_id, trained_weights=policy.state_dict())
+                    average.to(device)
                 policy.to(device)
     return TrainResult(out_dir=out_dir, epochs=max(tc.epochs, start_epoch), seconds=time.perf_counter() - t0,
                        final=parts_mean, trained=max(tc.epochs - start_epoch, 0))
 
 
-def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int, list[dict], str]:
-    """Load the checkpoint in out_dir into policy and optimizer; the epoch it ends, its log rows
-    and its run identity.
+def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer, average=None) -> tuple[int, list[dict], str]:
+    """Load the checkpoint in out_dir into policy and optimizer (and the moving average, when the run
+    keeps one: the checkpoint's weights are then the average, the train state holds the policy's);
+    the epoch it ends, its log rows and its run identity.
 
     A folder without a checkpoint starts fresh (epoch 0, a new identity). A folder with weights
     but no usable train state, whose log does not cover the checkpoint's epochs, whose files
@@ -165,6 +195,10 @@ def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int
         raise TrainingError(f"--resume: {exc}, so the run cannot be continued; {fix}") from None
     if replace(ck.cfg, train=cfg.train) != cfg or ck.cfg.train.batch_size != cfg.train.batch_size:
         raise TrainingError(f"--resume: the checkpoint in {out_dir} was made with a different config")
+    if ck.cfg.train.ema_decay != cfg.train.ema_decay:
+        raise TrainingError(f"--resume: the checkpoint in {out_dir} was trained with train.ema_decay="
+                            f"{ck.cfg.train.ema_decay:g}, not {cfg.train.ema_decay:g}; the moving average cannot "
+                            "change mid-run")
     start_epoch = int(state["epoch"])
     if start_epoch != ck.epoch:
         raise TrainingError(f"--resume: {out_dir} holds weights of epoch {ck.epoch} but optimizer "
@@ -173,7 +207,17 @@ def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer) -> tuple[int
         raise TrainingError(f"--resume: {out_dir} already holds {start_epoch} epochs, more than the "
                             f"{cfg.train.epochs} asked for; nothing trained (a run is never cut back): ask for "
                             f"--epochs {start_epoch} or more, or choose another --out")
-    policy.load_state_dict(ck.policy.state_dict())
+    if average is None:
+        policy.load_state_dict(ck.policy.state_dict())
+    else:
+        if "trained_weights" not in state:
+            raise TrainingError(f"--resume: {state_file} holds no trained weights beside the moving average in "
+                                f"{checkpoint.MODEL_FILE}, so the run cannot be continued; {fix}")
+        average.load_state_dict(ck.policy.state_dict())
+        try:
+            policy.load_state_dict(state["trained_weights"])
+        except RuntimeError:
+            raise TrainingError(f"--resume: the trained weights in {state_file} do not fit the model; {fix}") from None
     try:
         optimizer.load_state_dict(state["optimizer"])
     except (ValueError, KeyError, TypeError, RuntimeError) as exc:

@@ -11,6 +11,9 @@ Verdicts:
   lies above 0, *direction reversed* when it lies below, *inconclusive* when it covers 0;
 - a qualitative claim (where the MI peaks): *reproduced* or *not reproduced*;
 - *not measured*, with the reason, where no table or no method of the harness measures it.
+A claim with `extends = "ID"` is not the paper's: it applies paper claim ID's contrast to a method the
+paper did not run (Diffusion Policy in place of FM); it is scored by the same rules, in its own table
+and its own count, never among the paper's claims.
 Intervals: the two-level bootstrap (seeds, then episodes / pairs / targets / samples) for means of
 per-unit values; a t-interval over seeds for per-seed statistics (route entropy).
 """
@@ -43,6 +46,7 @@ class Claim:
     measure: str
     paper: float | None = None
     params: dict = field(default_factory=dict)
+    extends: str | None = None  # the paper claim whose contrast this one applies to another method
 
 
 @dataclass(frozen=True)
@@ -66,17 +70,28 @@ def load_claims(path: Path = CLAIMS_FILE) -> list[Claim]:
         entry = dict(entry)
         try:
             claim = Claim(entry.pop("id"), entry.pop("statement"), entry.pop("where"), entry.pop("measure"),
-                          entry.pop("paper", None), entry)
+                          entry.pop("paper", None), extends=entry.pop("extends", None), params=entry)
         except KeyError as exc:
             raise TableError(f"report: a claim in {path} lacks {exc}") from None
         if claim.id in seen:
             raise TableError(f"report: claim '{claim.id}' appears twice in {path}")
         if claim.measure not in MEASURES:
             raise TableError(f"report: claim '{claim.id}' names an unknown measure '{claim.measure}'")
-        if claim.measure in NEEDS_PAPER and claim.paper is None:
+        if claim.extends is None and claim.measure in NEEDS_PAPER and claim.paper is None:
             raise TableError(f"report: claim '{claim.id}' ({claim.measure}) needs the paper's number")
+        if claim.extends is not None and claim.measure not in DIRECTION_MEASURES:
+            raise TableError(f"report: claim '{claim.id}' extends '{claim.extends}' but its measure "
+                             f"'{claim.measure}' needs the paper's number; an extension compares two methods")
+        if claim.extends is not None and claim.paper is not None:
+            raise TableError(f"report: claim '{claim.id}' extends '{claim.extends}', so the paper has no number "
+                             "for it; drop its `paper`")
         seen.add(claim.id)
         claims.append(claim)
+    by_id = {c.id: c for c in claims}
+    for claim in claims:
+        if claim.extends is not None and (claim.extends not in by_id or by_id[claim.extends].extends is not None):
+            raise TableError(f"report: claim '{claim.id}' extends '{claim.extends}', which is not a paper claim "
+                             f"of {path}")
     return claims
 
 
@@ -188,6 +203,16 @@ def _difference(a: pd.DataFrame, b: pd.DataFrame, metric: str, unit: str, purpos
     return float(a[metric].mean() - b[metric].mean()), (float(lo), float(hi))
 
 
+def _sides(a: pd.DataFrame, b: pd.DataFrame) -> str:
+    """Seeds on each side of a difference, and the CPU kinds where the two sides' differ (other weights)."""
+    text = f"{a.seed.nunique()} / {b.seed.nunique()} seeds"
+    if "machine" in a.columns and "machine" in b.columns:
+        kinds_a, kinds_b = sorted(a.machine.unique()), sorted(b.machine.unique())
+        if kinds_a != kinds_b:
+            text += f"; made on {' + '.join(kinds_a)} / {' + '.join(kinds_b)}"
+    return text
+
+
 def _direction(claim: Claim, label: str, diff: float, interval: tuple, seeds: str) -> Measured:
     text = f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] ({seeds})"
     return Measured(label, diff, text, direction_verdict(interval))
@@ -202,7 +227,7 @@ def _success_difference(tables, claim: Claim) -> list[Measured]:
     for label, rows in _avoiding_settings(episodes, [method, other]):
         a, b = rows[rows.method == method], rows[rows.method == other]
         diff, interval = _difference(a, b, "success", "episode", f"scorecard/{claim.id}/{label}")
-        out.append(_direction(claim, label, diff, interval, f"{a.seed.nunique()} / {b.seed.nunique()} seeds"))
+        out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
 
 
@@ -228,7 +253,7 @@ def _coverage_difference(tables, claim: Claim) -> list[Measured]:
     for label, rows in _pusht_rows(tables, [method, other]):
         a, b = rows[rows.method == method], rows[rows.method == other]
         diff, interval = _difference(a, b, "max_coverage", "episode", f"scorecard/{claim.id}/{label}")
-        out.append(_direction(claim, label, diff, interval, f"{a.seed.nunique()} / {b.seed.nunique()} seeds"))
+        out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
 
 
@@ -275,7 +300,7 @@ def _intervention_difference(tables, claim: Claim) -> list[Measured]:
             out.append(Measured(label, None, "—", f"not comparable: {why}"))
             continue
         diff, interval = _difference(a, b, p["metric"], "state_id", f"scorecard/{claim.id}/{label}")
-        out.append(_direction(claim, label, diff, interval, f"{a.seed.nunique()} / {b.seed.nunique()} seeds"))
+        out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
 
 
@@ -447,6 +472,8 @@ MEASURES = {
     "control_breadth": _control_breadth, "control_free": _control_free,
     "crossing": _crossing, "crossing_difference": _crossing_difference, "not_run": _not_run,
 }
+DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
+                      "crossing_difference"}
 NEEDS_PAPER = {"avoiding_success", "avoiding_entropy", "pusht_coverage", "intervention", "control_breadth",
                "control_free", "crossing"}
 
@@ -461,8 +488,10 @@ def score(tables: dict[str, pd.DataFrame], claims: list[Claim]) -> pd.DataFrame:
             measured = [Measured("—", None, "—", f"not measured: {reason}")]
         for m in measured:
             rows.append({"claim": claim.id, "statement": claim.statement, "where": claim.where,
-                         "paper": claim.paper, "setting": m.setting, "ours": m.text, "verdict": m.verdict})
-    return pd.DataFrame(rows, columns=["claim", "statement", "where", "paper", "setting", "ours", "verdict"])
+                         "paper": claim.paper, "extends": claim.extends, "setting": m.setting, "ours": m.text,
+                         "verdict": m.verdict})
+    return pd.DataFrame(rows, columns=["claim", "statement", "where", "paper", "extends", "setting", "ours",
+                                       "verdict"])
 
 
 def _table(rows: pd.DataFrame) -> list[str]:
@@ -473,22 +502,40 @@ def _table(rows: pd.DataFrame) -> list[str]:
     return lines
 
 
+def _counts(rows: pd.DataFrame) -> str:
+    counts = rows.verdict.str.split(r" \(|:", regex=True).str[0].value_counts()  # the verdict, no reason
+    return ", ".join(f"{n} {v}" for v, n in counts.items())
+
+
+def _extension_part(rows: pd.DataFrame, level: str) -> list[str]:
+    """The extensions' table: the paper's contrasts applied to methods the paper did not run."""
+    if rows.empty:
+        return []
+    return [f"{level} Beyond the paper: its contrasts against other methods", "",
+            "Not claims of the paper and not counted above: each row applies one of the paper's contrasts (named "
+            "under Where) to a method the paper did not run, scored by the same rules "
+            f"({len(rows)} row{'s' if len(rows) != 1 else ''}: {_counts(rows)}).", "", *_table(rows)]
+
+
 def scorecard_section(tables: dict[str, pd.DataFrame], out: Path) -> str:
     """The section of the main report (measured claims only) and `reproduction.md` (every claim)."""
     rows = score(tables, load_claims())
-    measured = rows[~rows.verdict.str.startswith("not measured")]
+    is_paper = rows.extends.isna()
+    not_measured = rows.verdict.str.startswith("not measured")
+    measured = rows[is_paper & ~not_measured]
     if measured.empty:
         return ""
-    counts = measured.verdict.str.split(r" \(|:", regex=True).str[0].value_counts()  # the verdict, no reason
-    summary = ", ".join(f"{n} {v}" for v, n in counts.items())
     intro = ["Each claim of the paper the harness measures, the paper's number beside ours (mean ± s.d. over seeds, "
              "95% interval in brackets: two-level bootstrap for rates, t over seeds for route entropy and the "
              "crossing metrics) and the verdict the numbers give (reproduced: the paper's number lies in our "
              "interval; higher / lower; for a direction claim reproduced / direction reversed / inconclusive). "
-             f"Measured here: {len(measured)} rows ({summary}); "
-             f"{rows[rows.verdict.str.startswith('not measured')].claim.nunique()} claims not measured "
+             f"Measured here: {len(measured)} rows ({_counts(measured)}); "
+             f"{rows[is_paper & not_measured].claim.nunique()} claims not measured "
              "(listed with their reasons in `reproduction.md`)."]
-    text = "\n".join(["# Reproduction scorecard", "", *intro, "", *_table(rows)]) + "\n"
+    file_part = _extension_part(rows[~is_paper], "##")
+    text = "\n".join(["# Reproduction scorecard", "", *intro, "", *_table(rows[is_paper]),
+                      *([""] + file_part if file_part else [])]) + "\n"
     write_text(out / "reproduction.md", text)
-    return "\n".join(["## Reproduction scorecard", "", *intro, "", *_table(measured)])
-
+    report_part = _extension_part(rows[~is_paper & ~not_measured], "###")
+    return "\n".join(["## Reproduction scorecard", "", *intro, "", *_table(measured),
+                      *([""] + report_part if report_part else [])])
