@@ -4,6 +4,7 @@ labels, the loader's refusals and the deploy/intervene/report commands on a tiny
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
@@ -347,3 +348,37 @@ def test_intervene_video_panels_share_the_prefix(tiny_runs, tmp_path):
     boxes = [video.panel_box(i, len(clip.tracks), (64, 64)) for i in range(len(clip.tracks))]
     for t in range(clip.shared_prefix):
         assert all(np.array_equal(frames[t][boxes[0]], frames[t][b]) for b in boxes[1:])
+
+
+def test_training_length_section_on_planted_runs(tmp_path):
+    from slfm_cli.report.pusht import training_length_section
+
+    rows = [{"method": m, "recipe_preset": "cpu", "epochs": e, "seed": s, "episode": i,
+             "max_coverage": cov + 0.01 * s, "success": cov > 0.8}
+            for m, curve in (("dp", {200: 0.6, 1000: 0.8}), ("fm", {200: 0.8}))
+            for e, cov in curve.items() for s in ((0, 1) if e == 200 else (0,)) for i in range(4)]
+    text = training_length_section(pd.DataFrame(rows), tmp_path)
+    assert "| dp | cpu | 200 | 2 | 0.605 ± 0.007 | 0.600 (s0), 0.610 (s1) |" in text
+    assert "| dp | cpu | 1000 | 1 | 0.800 | 0.800 (s0) |" in text
+    assert "| fm |" not in text  # one length only: no curve
+    assert (tmp_path / "pusht_training_length.png").is_file()
+    assert training_length_section(pd.DataFrame(rows)[lambda d: d.method == "fm"], tmp_path / "none") == ""
+
+
+def test_a_longer_run_continues_the_shorter_and_the_report_draws_the_curve(tiny_runs, tmp_path):
+    import shutil
+
+    longer = tmp_path / "fm-longer"
+    shutil.copytree(tiny_runs / "fm", longer)
+    result = runner.invoke(app, ["train", "--task", "pusht", "--method", "fm", *TINY[:-2], "--epochs", "3",
+                                 "--out", str(longer), "--resume", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    for ck, folder in ((tiny_runs / "fm", tmp_path / "e2"), (longer, tmp_path / "e3")):
+        result = runner.invoke(app, ["deploy", "--checkpoint", str(ck), "--out", str(folder), "--episodes", "2",
+                                     "--no-progress"])
+        assert result.exit_code == 0, result.output
+    result = runner.invoke(app, ["report", str(tmp_path / "e2"), str(tmp_path / "e3"), "--out", str(tmp_path / "r")])
+    assert result.exit_code == 0, result.output
+    assert "## PushT: coverage against training length" in result.output
+    assert " | 2 | 1 | " in result.output and " | 3 | 1 | " in result.output
+    assert (tmp_path / "r" / "pusht_training_length.png").is_file()

@@ -16,7 +16,7 @@ from .loading import collect
 from .mi import mi_section, mi_table
 from .protocol import intervention_section
 from .provenance import provenance_section
-from .pusht import pusht_intervention_section, pusht_section
+from .pusht import pusht_intervention_section, pusht_section, training_length_section
 from .scorecard import scorecard_section
 from .sensitivity import sensitivity_section
 from .sources import sources_section
@@ -44,6 +44,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
                                         "D3IL Avoiding", out))
     if "pusht_episodes" in tables:
         sections.append(pusht_section(tables["pusht_episodes"]))
+        sections.append(training_length_section(tables["pusht_episodes"], out))
     if "pusht_interventions" in tables:
         sections.append(pusht_intervention_section(tables["pusht_interventions"], out))
     if "pusht_sources" in tables:

@@ -375,13 +375,12 @@ def _provenance_labels(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
     return df.assign(made_with=made_with, machine=where)
 
 
-def recipe_of(config: dict) -> str:
-    """'PRESET, N epochs': the preset whose values the stored config carries apart from the epoch
-    count (named changes beside it, or 'custom'; see preset_of), and the epochs it trained for."""
+def _recipe_parts(config: dict) -> tuple[str, int]:
+    """The preset whose values the stored config carries apart from the epoch count (named changes
+    beside it, or 'custom'; see preset_of), and the epochs it trained for."""
     from tasks.pusht_task import PushTTask
 
-    preset = _preset(config, PushTTask().defaults(), ignore=("epochs",))
-    return f"{preset}, {int(config.get('train', {}).get('epochs', 0))} epochs"
+    return _preset(config, PushTTask().defaults(), ignore=("epochs",)), int(config.get("train", {}).get("epochs", 0))
 
 
 def _label_pusht_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
@@ -391,9 +390,9 @@ def _label_pusht_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) ->
                                                for s in ("model", "loss", "train")):
         raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
     try:
-        recipe = recipe_of(config)
+        preset, epochs = _recipe_parts(config)
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
-    return df.assign(recipe=recipe)
+    return df.assign(recipe=f"{preset}, {epochs} epochs", recipe_preset=preset, epochs=epochs)
 
 

@@ -175,3 +175,55 @@ def branch_figure(pairs: pd.DataFrame, target: Path, n_states: int = 4, horizon:
             axes[r, c].set_visible(False)
     save_figure(fig, target)
     return True
+
+
+def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
+    """Mean max coverage against training epochs, for every method and preset trained to two or more
+    lengths: is the PushT column measured at convergence? Empty when no method has two lengths."""
+    per_seed = (episodes.groupby(["method", "recipe_preset", "epochs", "seed"])
+                .agg(coverage=("max_coverage", "mean"), success=("success", "mean")).reset_index())
+    curves = [(key, g) for key, g in per_seed.groupby(["method", "recipe_preset"]) if g.epochs.nunique() >= 2]
+    if not curves:
+        return ""
+    curves.sort(key=lambda item: (_ordered(per_seed.method).index(item[0][0]), item[0][1]))
+    lines = ["## PushT: coverage against training length", "",
+             "The same method and preset trained for different numbers of epochs (a longer run continues the "
+             "shorter one: the learning rate is constant, so epoch N of a 2000-epoch run is epoch N of a "
+             "200-epoch run). Mean max coverage, mean ± s.d. over the seeds at each length (per-seed values "
+             "beside); Paper: its PushT column, whose training length the paper does not give.", "",
+             "| Method | Preset | Epochs | Seeds | Mean max coverage | Per seed | Success | Paper |",
+             "|---|---|---|---|---|---|---|---|"]
+    for (method, preset), g in curves:
+        paper = PAPER_PUSHT.get(method)
+        for epochs, e in g.groupby("epochs"):
+            values = ", ".join(f"{v:.3f} (s{int(s)})" for s, v in zip(e.seed, e.coverage, strict=True))
+            lines.append(f"| {method} | {preset} | {epochs} | {len(e)} | {_spread(e.coverage.to_numpy())} | {values} | "
+                         f"{_spread(e.success.to_numpy())} | {'n/a' if paper is None else f'{paper:.3f}'} |")
+    figure = out / "pusht_training_length.png"
+    _training_length_figure(curves, figure)
+    lines += ["", "Mean max coverage against epochs (dots: seeds; line: their mean; dashed: the paper's number).",
+              "", f"![PushT coverage against training length]({figure.name})"]
+    return "\n".join(lines)
+
+
+def _training_length_figure(curves, target: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    colours = plt.get_cmap("tab10")
+    for i, ((method, preset), g) in enumerate(curves):
+        colour = colours(i % 10)
+        means = g.groupby("epochs").coverage.mean()
+        ax.plot(means.index, means.to_numpy(), color=colour, marker="o", label=f"{method} ({preset})")
+        ax.scatter(g.epochs, g.coverage, color=colour, s=12, alpha=0.6)
+        if method in PAPER_PUSHT:
+            ax.axhline(PAPER_PUSHT[method], color=colour, ls="--", lw=0.8)
+    ax.set_xscale("log")
+    ax.set_xlabel("training epochs")
+    ax.set_ylabel("mean max coverage")
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    save_figure(fig, target)
