@@ -43,7 +43,8 @@ def test_a_row_pooling_other_versions_or_machines_is_named(tmp_path):
     text = build_report([tmp_path], tmp_path)
     section = text[text.index("## Provenance of pooled rows"):]
     row = next(line for line in section.splitlines() if line.startswith("| avoiding_episodes |"))
-    assert "FM (backend pointmass, l3_radius 0.025, preset custom " in row
+    # the planted config lacks most keys: they read as their defaults, as loading it would
+    assert "FM (backend pointmass, l3_radius 0.025, preset default + model.depth=3, train.epochs=10)" in row
     assert "0: " in row and "mujoco 4.0.1" in row and "AMD EPYC 9B14" in row
     assert row.count("; ") == 2  # three distinct (versions, machine): seeds 0, 1 and 2 apart
 
