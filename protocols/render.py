@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from slfm_cli.core.checkpoint import Checkpoint
-from slfm_cli.core.config import ConfigError, RunConfig
+from slfm_cli.core.config import ConfigError, with_defaults
 from tasks.avoiding import AvoidingEnv
 
 from .intervene import intervention_kind, plan_branches
@@ -475,11 +475,8 @@ def check_table_checkpoint(ck: Checkpoint, meta: dict, table: Path) -> None:
 
     stored = meta.get("config")
     mine = json.loads(json.dumps(ck.cfg.to_dict()))  # as the table stored it (tuples become lists)
-    if stored is not None:
-        # keys added since the table was made take their defaults, which keep the old behaviour
-        defaults = json.loads(RunConfig().to_json())
-        stored = {s: {**defaults[s], **v} if isinstance(v, dict) and isinstance(defaults.get(s), dict) else v
-                  for s, v in stored.items()}
+    if isinstance(stored, dict):
+        stored = with_defaults(stored)  # keys added since the table was made
     if stored is not None and stored != mine:
         keys = sorted({f"{s}.{k}" for s in set(stored) | set(mine) if isinstance(stored.get(s), dict)
                        for k in set(stored.get(s) or {}) | set(mine.get(s) or {})

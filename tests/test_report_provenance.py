@@ -53,3 +53,16 @@ def test_no_section_when_every_table_of_a_row_was_made_alike(tmp_path):
     plant(tmp_path, 0)
     plant(tmp_path, 1)
     assert "Provenance of pooled rows" not in build_report([tmp_path], tmp_path)
+
+
+def test_tables_made_before_a_config_key_existed_share_a_row_with_newer_ones(tmp_path):
+    """An older table's config lacks a key added since (at its old-behaviour default): one setting still."""
+    from slfm_cli.core.config import RunConfig
+
+    full = {**RunConfig().to_dict(), "task": "avoiding", "method": "fm"}
+    for seed, config in ((0, full), (1, {**full, "train": {k: v for k, v in full["train"].items()
+                                                           if k != "ema_decay"}})):
+        write_table(episodes(seed), tmp_path / f"avoiding_episodes-fm-s{seed}.parquet", "avoiding_episodes",
+                    {**config, "seed": seed}, {"eval_seed": seed, "backend": "pointmass", "l3_radius": 0.025})
+    rows = collect([tmp_path])["avoiding_episodes"]
+    assert sorted(rows.seed.unique()) == [0, 1] and rows.preset.nunique() == 1

@@ -238,6 +238,14 @@ def from_dict(d: dict[str, Any]) -> RunConfig:
     return cfg
 
 
+def with_defaults(stored: dict[str, Any]) -> dict[str, Any]:
+    """A stored config (as tables and checkpoints keep it) with the keys its sections lack filled in at their
+    defaults: a key added after the config was written defaults to the behaviour it was made with."""
+    defaults = json.loads(RunConfig().to_json())
+    return {name: {**defaults[name], **value} if isinstance(value, dict) and isinstance(defaults.get(name), dict)
+            else value for name, value in stored.items()}
+
+
 def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
     """The preset whose model/loss/train values a stored config carries ("default" or a preset
     name), so tables made before configs named their preset are labelled too. A config that
@@ -252,9 +260,7 @@ def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any], igno
     def values(d):
         return {f"{s}.{k}": v for s in sections for k, v in d.get(s, {}).items() if k not in skipped}
 
-    # a key the stored config lacks was added after it was made, at a default that keeps the old behaviour
-    defaults = values(json.loads(RunConfig().to_json()))
-    stored = {k: v for k, v in defaults.items() if k.split(".")[0] in config} | json.loads(json.dumps(values(config)))
+    stored = json.loads(json.dumps(values(with_defaults(config))))
     nearest = None
     for name in (None, *PRESETS):
         try:

@@ -12,7 +12,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..core.config import preset_of
+from ..core.config import preset_of, with_defaults
 from ..core.provenance import PINNED
 from ..core.tables import META_KEY, TableError, read_table
 
@@ -206,9 +206,11 @@ def _check_unique(kind: str, tables: list[_Table]) -> None:
 
 
 def _training_setting(config) -> dict:
-    """A stored config without what does not change the trained policy (seed aside, device and threads)."""
+    """A stored config without what does not change the trained policy (seed aside, device and threads),
+    keys added since it was written at their defaults."""
     setting = json.loads(json.dumps(config or {}))
     if isinstance(setting, dict):
+        setting = with_defaults(setting)
         setting.pop("seed", None)
         if isinstance(setting.get("train"), dict):
             for key in ("device", "threads"):
