@@ -109,6 +109,10 @@ def run_lock(out_dir: Path):
         os.close(fd)  # closing the descriptor releases the lock
 
 
+def _cpu_tensors(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return {k: v.detach().cpu().contiguous() for k, v in state.items()}
+
+
 def save(out_dir: Path, policy: Method, cfg: RunConfig, obs_norm: Normalizer, act_norm: Normalizer,
          epoch: int, optimizer: torch.optim.Optimizer | None = None, extra: dict | None = None,
          log: pd.DataFrame | None = None, run_id: str | None = None,
@@ -127,7 +131,7 @@ def save(out_dir: Path, policy: Method, cfg: RunConfig, obs_norm: Normalizer, ac
     meta = {"config": cfg.to_dict(), "task": cfg.task, "method": cfg.method, "epoch": epoch,
             "obs_norm": _norm_to_json(obs_norm), "act_norm": _norm_to_json(act_norm),
             "obs_dim": policy.obs_dim, "act_dim": policy.act_dim, **stamp(), **(extra or {}), "run_id": run_id}
-    tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
+    tensors = _cpu_tensors(policy.state_dict())
     out_dir.mkdir(parents=True, exist_ok=True)
     recover(out_dir)  # a write interrupted earlier is finished (or discarded) first
     pending = out_dir / PENDING_DIR
@@ -137,7 +141,7 @@ def save(out_dir: Path, policy: Method, cfg: RunConfig, obs_norm: Normalizer, ac
         if optimizer is not None:
             state = {"optimizer": optimizer.state_dict(), "epoch": epoch, "run_id": run_id}
             if trained_weights is not None:
-                state["trained_weights"] = {k: v.detach().cpu().contiguous() for k, v in trained_weights.items()}
+                state["trained_weights"] = _cpu_tensors(trained_weights)
             torch.save(state, pending / TRAIN_STATE_FILE)
         if log is not None:
             write_table(log, pending / LOG_FILE, "train_log", cfg.to_dict(), {"run_id": run_id})

@@ -119,8 +119,8 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
             sums: dict[str, float] = {}
             for i in range(steps_per_epoch):
                 idx = order[i * batch : (i + 1) * batch]
-                draws = step_draws(cfg, epoch * steps_per_epoch + i, idx.shape[0], policy.n_handles,
-                                   act.shape[1])
+                step = epoch * steps_per_epoch + i
+                draws = step_draws(cfg, step, idx.shape[0], policy.n_handles, act.shape[1])
                 draws = TrainDraws(eps=draws.eps.to(device), t=draws.t.to(device),
                                    handle_u=draws.handle_u.to(device))
                 out = policy.loss(obs[idx], act[idx], draws, labels[idx] if labels is not None else None)
@@ -132,7 +132,7 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
                     torch.nn.utils.clip_grad_norm_(policy.parameters(), tc.grad_clip)
                 optimizer.step()
                 if average is not None:
-                    update_average(average, policy, ema_decay_at(epoch * steps_per_epoch + i, tc.ema_decay))
+                    update_average(average, policy, ema_decay_at(step, tc.ema_decay))
                 for k, v in out.parts.items():
                     sums[k] = sums.get(k, 0.0) + float(v.detach())
             parts_mean = {k: v / steps_per_epoch for k, v in sums.items()}
@@ -141,17 +141,15 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
             bar.update(task_id, advance=1, info=info)
             last = epoch + 1 == tc.epochs
             if last or (epoch + 1) % tc.checkpoint_every == 0:
+                deployed = policy if average is None else average
                 policy.cpu()
+                deployed.cpu()
                 # weights, optimizer state and log are written as one unit (see checkpoint.save)
-                if average is None:
-                    checkpoint.save(out_dir, policy, cfg, obs_norm, act_norm, epoch + 1, optimizer,
-                                    log=pd.DataFrame(log_rows), run_id=run_id)
-                else:
-                    average.cpu()
-                    checkpoint.save(out_dir, average, cfg, obs_norm, act_norm, epoch + 1, optimizer,
-                                    log=pd.DataFrame(log_rows), run_id=run_id, trained_weights=policy.state_dict())
-                    average.to(device)
+                checkpoint.save(out_dir, deployed, cfg, obs_norm, act_norm, epoch + 1, optimizer,
+                                log=pd.DataFrame(log_rows), run_id=run_id,
+                                trained_weights=None if average is None else policy.state_dict())
                 policy.to(device)
+                deployed.to(device)
     return TrainResult(out_dir=out_dir, epochs=max(tc.epochs, start_epoch), seconds=time.perf_counter() - t0,
                        final=parts_mean, trained=max(tc.epochs - start_epoch, 0))
 
