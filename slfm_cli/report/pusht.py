@@ -201,7 +201,8 @@ def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
                          f"{_spread(e.success.to_numpy())} | {'n/a' if paper is None else f'{paper:.3f}'} |")
     figure = out / "pusht_training_length.png"
     _training_length_figure(curves, figure)
-    lines += ["", "Mean max coverage against epochs (dots: seeds; line: their mean; dashed: the paper's number).",
+    lines += ["", "Mean max coverage against epochs (one line per training seed, so a length with fewer seeds is "
+              "compared seed by seed; dashed: the paper's number).",
               "", f"![PushT coverage against training length]({figure.name})"]
     return "\n".join(lines)
 
@@ -216,9 +217,10 @@ def _training_length_figure(curves, target: Path) -> None:
     colours = plt.get_cmap("tab10")
     for i, ((method, preset), g) in enumerate(curves):
         colour = colours(i % 10)
-        means = g.groupby("epochs").coverage.mean()
-        ax.plot(means.index, means.to_numpy(), color=colour, marker="o", label=f"{method} ({preset})")
-        ax.scatter(g.epochs, g.coverage, color=colour, s=12, alpha=0.6)
+        # one line per seed: a mean line would join means over different seed sets when a length has fewer
+        for j, (_, run) in enumerate(g.sort_values("epochs").groupby("seed")):
+            ax.plot(run.epochs, run.coverage, color=colour, marker="o", ms=4, lw=1.0,
+                    label=f"{method} ({preset})" if j == 0 else None)
         if method in PAPER_PUSHT:
             ax.axhline(PAPER_PUSHT[method], color=colour, ls="--", lw=0.8)
     ax.set_xscale("log")
