@@ -161,3 +161,32 @@ def test_settings_table_compares_each_setting_with_fm_of_its_base_preset_and_win
     # the sigma_iso variant is compared with the cpu FM of window 5 (1 seed)
     assert "| 1 / 1 |" in rows[("`cpu + model.sigma_iso=1.0`", "5")]
     assert "+1.000 (+1.000–+1.000, handle more)" in rows[("`cpu + model.sigma_iso=1.0`", "5")]
+
+
+def test_avoiding_training_length_section_joins_the_lengths_of_one_run(tmp_path):
+    """dp at 1000 and 3000 epochs: one table row per length, seeds beside, the CPU kind named; a method deployed at
+    one length only has no curve."""
+    import json
+
+    from slfm_cli.core.config import build
+    from tasks.avoiding_task import AvoidingTask
+
+    def config(method: str, epochs: int) -> dict:
+        overrides = {"train": {"epochs": epochs}, "env": {"backend": "d3il"}}
+        return json.loads(build("avoiding", method, 0, AvoidingTask().defaults(), "cpu", overrides=overrides).to_json())
+
+    runs = (("dp", 1000, 0, 0.5), ("dp", 1000, 1, 0.25), ("dp", 3000, 0, 1.0), ("fm", 1000, 0, 0.75))
+    for method, epochs, seed, rate in runs:
+        ok = [i < rate * 4 for i in range(4)]
+        df = episodes(method, seed, ["000", "111", "000", "111"], ok).assign(backend="d3il", l3_radius=0.025)
+        write_table(df, tmp_path / f"e{epochs}" / f"avoiding_episodes-{method}-s{seed}.parquet", "avoiding_episodes",
+                    config(method, epochs), {"machine": {"cpu": "AMD EPYC", "torch_cpu_capability": "AVX2"}})
+    text = build_report([tmp_path / "e1000", tmp_path / "e3000"], tmp_path / "r")
+    part = text[text.index("## D3IL Avoiding: success against training length"):]
+    rows = [line for line in part.splitlines() if line.startswith("| Diffusion Policy")]
+    assert rows[0].startswith("| Diffusion Policy (DDIM) | D3IL Panda | cpu | 1000 | 2 | 0.375 ± 0.177 | "
+                              "0.500 (s0), 0.250 (s1) |")
+    assert rows[1].startswith("| Diffusion Policy (DDIM) | D3IL Panda | cpu | 3000 | 1 | 1.000 | 1.000 (s0) |")
+    assert rows[0].endswith("| AMD EPYC (AVX2) | — |") and len(rows) == 2
+    assert "| FM |" not in part.split("\n## ")[0]  # one length only
+    assert (tmp_path / "r" / "avoiding_training_length.png").is_file()

@@ -70,6 +70,9 @@ EXTENSION = ('[[claim]]\nid = "e"\nstatement = "s"\nwhere = "w"\nmeasure = "avoi
     (PAPER_CLAIM + EXTENSION.format(extra='').replace('"p"', '"q"'), "'q', which is not a paper claim"),
     (PAPER_CLAIM + EXTENSION.format(extra='').replace("avoiding_success_difference", "avoiding_success"),
      "an extension compares two methods"),
+    (PAPER_CLAIM + EXTENSION.format(extra='other_preset = "cpu"\n').replace("avoiding_success_difference",
+                                                                            "pusht_coverage_difference"),
+     "names `other_preset`, which only the Avoiding contrasts"),
 ])
 def test_a_bad_claims_file_is_one_error(tmp_path, text, needle):
     path = tmp_path / "claims.toml"
@@ -229,3 +232,26 @@ def test_a_difference_names_the_cpu_kinds_when_its_sides_differ():
     assert ours.endswith("(3 / 3 seeds; made on AMD EPYC (AVX2) / Intel Xeon (AVX512))")
     same = score({"avoiding_episodes": pd.concat([a, b.assign(machine="AMD EPYC (AVX2)")])}, [c]).ours.iloc[0]
     assert same.endswith("(3 / 3 seeds)")
+
+
+def test_other_preset_reads_the_other_side_at_its_own_training_length():
+    """`dp` at 3000 epochs against SL-FM at the preset's 1000: the label says so, the rows are those two."""
+    longer = "cpu + train.epochs=3000"
+    tables = {"avoiding_episodes": pd.concat([episodes("slfm", 0.8), episodes("dp", 0.4),
+                                              episodes("dp", 0.95, seeds=(0, 1)).assign(preset=longer)])}
+    same = claim("avoiding_success_difference", method="slfm", other="dp")
+    own = claim("avoiding_success_difference", method="slfm", other="dp", other_preset=longer)
+    assert verdicts(tables, same) == ["reproduced"]
+    rows = score(tables, [own])
+    assert rows.setting.tolist() == [f"D3IL Panda, preset `cpu`; `dp` at preset `{longer}`"]
+    assert rows.verdict.tolist() == ["direction reversed"] and rows.ours.iloc[0].startswith("-0.150")
+    assert "(3 / 2 seeds)" in rows.ours.iloc[0]
+    assert verdicts({"avoiding_episodes": episodes("slfm", 0.8)}, own)[0].startswith("not measured")
+    handle = pairs("slfm", "change_handle", 0.9, 0.0, rule="depth>=-0.15", step=12)
+    noise = pairs("dp", "noise_resample", 0.5, 0.0, rule="depth>=-0.15", step=14).assign(preset=longer)
+    contrast = claim("intervention_difference", method="slfm", intervention="change_handle", other="dp",
+                     other_intervention="noise_resample", metric="route_changed", other_preset=longer)
+    rows = score({"avoiding_interventions": pd.concat([handle, noise])}, [contrast])
+    assert rows.verdict.tolist() == ["reproduced"] and rows.ours.iloc[0].startswith("+0.400")
+    assert rows.setting.iloc[0] == (f"D3IL Panda, preset `cpu`; `dp` at preset `{longer}`, rule `depth>=-0.15` "
+                                    "(median decision step 12)")

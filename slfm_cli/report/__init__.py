@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .avoiding import avoiding_section
+from .avoiding import training_length_section as avoiding_training_length_section
 from .common import GROUP, write_text
 from .control import control_section
 from .crossing import crossing_section
@@ -33,6 +34,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
         sections.append(crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out))
     if "avoiding_episodes" in tables:
         sections.append(avoiding_section(tables["avoiding_episodes"], tables.get("avoiding_steps"), out))
+        sections.append(avoiding_training_length_section(tables["avoiding_episodes"], out))
         derived["mi"] = mi_table(tables["avoiding_episodes"])
         sections.append(mi_section(derived["mi"], out))
     if "avoiding_interventions" in tables:

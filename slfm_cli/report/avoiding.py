@@ -121,3 +121,73 @@ def rollout_figure(episodes: pd.DataFrame, steps: pd.DataFrame, target: Path) ->
         ax.set_ylim(0.18, 0.82)
         ax.set_aspect("equal")
     save_figure(fig, target)
+
+
+def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
+    """Success and route entropy against training epochs, for every method and preset deployed at two or more
+    lengths: is a method's row measured at convergence? Empty when no method has two lengths."""
+    if "epochs" not in episodes.columns:
+        return ""
+    stats = per_seed(episodes)
+    recipe = episodes[[*GROUP, "method", "seed", "recipe_preset", "epochs", "machine"]].drop_duplicates(
+        [*GROUP, "method", "seed"])
+    stats = stats.merge(recipe, on=[*GROUP, "method", "seed"])
+    key = ["backend", "l3_radius", "recipe_preset", "method"]
+    curves = [(k, g) for k, g in stats.groupby(key, sort=True) if g.epochs.nunique() >= 2]
+    if not curves:
+        return ""
+    lines = ["## D3IL Avoiding: success against training length", "",
+             "One method and preset deployed after different numbers of training epochs (the learning rate is "
+             "constant, so a longer run continues a shorter one exactly). Mean ± s.d. over the seeds at each "
+             "length, each seed's value beside with the CPU kind it was trained on (another kind trains other "
+             "weights, so one seed on two kinds is two runs). Paper: its Avoiding table (its appendix trains the "
+             "representative SL-FM run 2000 epochs; `cpu` trains 1000).", "",
+             "| Method | Backend | Preset | Epochs | Seeds | Success | Per seed | Entropy | Trained on "
+             "| Paper success |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for (backend, _, preset, method), g in curves:
+        paper = PAPER_AVOIDING.get(method)
+        for epochs, e in g.groupby("epochs"):
+            values = ", ".join(f"{v:.3f} (s{int(s)})" for s, v in zip(e.seed, e.success, strict=True))
+            lines.append(f"| {method_label(method)} | {BACKEND_LABELS.get(backend, backend)} | {preset} | {epochs} | "
+                         f"{len(e)} | {_fmt(e.success.to_numpy())} | {values} | {_fmt(e.entropy.to_numpy())} | "
+                         f"{'; '.join(sorted(e.machine.unique()))} | {'—' if paper is None else f'{paper[0]:.3f}'} |")
+    figure = out / "avoiding_training_length.png"
+    _training_length_figure(curves, figure)
+    lines += ["", "Success and route entropy against epochs: one line per training seed and CPU kind (a line joins "
+              "only the lengths of one run); dashed: the paper's number.", "",
+              f"![Avoiding success against training length]({figure.name})"]
+    return "\n".join(lines)
+
+
+def _training_length_figure(curves, target: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    colours = plt.get_cmap("tab10")
+    markers = "osd^v<>"
+    kinds = sorted({m for _, g in curves for m in g.machine})
+    for i, ((backend, _, preset, method), g) in enumerate(curves):
+        colour = colours(i % 10)
+        for j, ((machine, _), run) in enumerate(g.sort_values("epochs").groupby(["machine", "seed"])):
+            marker = markers[kinds.index(machine) % len(markers)]
+            for ax, column in zip(axes, ("success", "entropy"), strict=True):
+                ax.plot(run.epochs, run[column], color=colour, marker=marker, ms=4, lw=1.0,
+                        label=f"{method_label(method)} ({preset}, {backend})" if j == 0 else None)
+        paper = PAPER_AVOIDING.get(method)
+        for ax, value in zip(axes, paper or (), strict=False):
+            if value is not None:
+                ax.axhline(value, color=colour, ls="--", lw=0.8)
+    for ax, name in zip(axes, ("success", "route entropy (normalised)"), strict=True):
+        ax.set_xscale("log")
+        ax.set_xlabel("training epochs")
+        ax.set_ylabel(name)
+        ax.set_ylim(0, 1)
+    axes[0].legend(fontsize=7)
+    if len(kinds) > 1:
+        axes[1].set_title("markers: " + ", ".join(f"{markers[k % len(markers)]} {m}" for k, m in enumerate(kinds)),
+                          fontsize=6)
+    save_figure(fig, target)

@@ -343,6 +343,7 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
     try:
         execute_steps = int(config.get("data", {}).get("execute_steps", 1))
         preset = _preset(config, AvoidingTask().defaults())
+        recipe_preset, epochs = _recipe_parts(config, AvoidingTask().defaults())
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
     df = df.copy()
@@ -352,6 +353,8 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
         df["l3_radius"] = meta.get("l3_radius", 0.025)
     df["preset"] = preset
     df["execute_steps"] = execute_steps
+    if "episode" in df.columns:  # a deployment: its training length beside the preset (the training-length curve)
+        df["recipe_preset"], df["epochs"] = recipe_preset, epochs
     timing = meta.get("timing")
     if "episode" in df.columns and isinstance(timing, dict) and isinstance(timing.get("total_s"), (int, float)):
         # a deployment's wall time, shared out over its episodes (the sensitivity table's cost per 480 rollouts)
@@ -377,12 +380,10 @@ def _provenance_labels(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
     return df.assign(made_with=made_with, machine=where)
 
 
-def _recipe_parts(config: dict) -> tuple[str, int]:
+def _recipe_parts(config: dict, task_defaults: dict) -> tuple[str, int]:
     """The preset whose values the stored config carries apart from the epoch count (named changes
     beside it, or 'custom'; see preset_of), and the epochs it trained for."""
-    from tasks.pusht_task import PushTTask
-
-    return _preset(config, PushTTask().defaults(), ignore=("epochs",)), int(config.get("train", {}).get("epochs", 0))
+    return _preset(config, task_defaults, ignore=("epochs",)), int(config.get("train", {}).get("epochs", 0))
 
 
 def _label_pusht_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
@@ -391,8 +392,10 @@ def _label_pusht_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) ->
     if not isinstance(config, dict) or not all(isinstance(config.get(s, {}), dict)
                                                for s in ("model", "loss", "train")):
         raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
+    from tasks.pusht_task import PushTTask
+
     try:
-        preset, epochs = _recipe_parts(config)
+        preset, epochs = _recipe_parts(config, PushTTask().defaults())
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
     return df.assign(recipe=f"{preset}, {epochs} epochs", recipe_preset=preset, epochs=epochs)

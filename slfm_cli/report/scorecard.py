@@ -13,7 +13,8 @@ Verdicts:
 - *not measured*, with the reason, where no table or no method of the harness measures it.
 A claim with `extends = "ID"` is not the paper's: it applies paper claim ID's contrast to a method the
 paper did not run (Diffusion Policy in place of FM); it is scored by the same rules, in its own table
-and its own count, never among the paper's claims.
+and its own count, never among the paper's claims. A two-method contrast may name `other_preset`: the other
+method's side is then read at that preset (its own training length) instead of the claim method's.
 Intervals: the two-level bootstrap (seeds, then episodes / pairs / targets / samples) for means of
 per-unit values; a t-interval over seeds for per-seed statistics (route entropy).
 """
@@ -85,6 +86,9 @@ def load_claims(path: Path = CLAIMS_FILE) -> list[Claim]:
         if claim.extends is not None and claim.paper is not None:
             raise TableError(f"report: claim '{claim.id}' extends '{claim.extends}', so the paper has no number "
                              "for it; drop its `paper`")
+        if "other_preset" in claim.params and claim.measure not in OTHER_PRESET_MEASURES:
+            raise TableError(f"report: claim '{claim.id}' names `other_preset`, which only the Avoiding contrasts "
+                             f"({', '.join(sorted(OTHER_PRESET_MEASURES))}) read")
         seen.add(claim.id)
         claims.append(claim)
     by_id = {c.id: c for c in claims}
@@ -159,6 +163,25 @@ def _avoiding_settings(df: pd.DataFrame, methods: list[str]) -> list[tuple[str, 
     return out
 
 
+def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, pd.DataFrame, pd.DataFrame]]:
+    """(label, the setting's rows, the claim's method's rows, the other method's rows) per setting. Both sides
+    share the setting, unless the claim names `other_preset`: then the other side is that preset on the same
+    backend, so each method is scored at its own training length (Diffusion Policy needs about three times
+    FM's epochs)."""
+    method, other = claim.params["method"], claim.params["other"]
+    other_preset = claim.params.get("other_preset")
+    if other_preset is None:
+        return [(label, rows, rows[rows.method == method], rows[rows.method == other])
+                for label, rows in _avoiding_settings(df, [method, other])]
+    base = df[df.l3_radius == 0.025] if "l3_radius" in df.columns else df
+    out = []
+    for label, rows in _avoiding_settings(df, [method]):
+        b = base[(base.backend == rows.backend.iloc[0]) & (base.preset == other_preset) & (base.method == other)]
+        if not b.empty:
+            out.append((f"{label}; `{other}` at preset `{other_preset}`", rows, rows[rows.method == method], b))
+    return out
+
+
 # --- measures ---------------------------------------------------------------------------------------------
 def _rate(claim: Claim, label: str, g: pd.DataFrame, metric: str, unit: str) -> Measured:
     """A value claim on the mean of per-unit values (episodes, pairs): two-level bootstrap interval."""
@@ -222,10 +245,8 @@ def _success_difference(tables, claim: Claim) -> list[Measured]:
     episodes = tables.get("avoiding_episodes")
     if episodes is None:
         return []
-    method, other = claim.params["method"], claim.params["other"]
     out = []
-    for label, rows in _avoiding_settings(episodes, [method, other]):
-        a, b = rows[rows.method == method], rows[rows.method == other]
+    for label, _, a, b in _two_sides(episodes, claim):
         diff, interval = _difference(a, b, "success", "episode", f"scorecard/{claim.id}/{label}")
         out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
@@ -257,31 +278,32 @@ def _coverage_difference(tables, claim: Claim) -> list[Measured]:
     return out
 
 
-def _protocol_pairs(tables, methods: list[str]) -> list[tuple[str, pd.DataFrame]]:
-    """(setting, prepared pairs) at window 5 for the paper's band rule and for the depth rule before level 1
-    (a real prefix); the label names the rule and where it decided (median decision step)."""
+def _protocol_rules(tables) -> list[tuple[str, pd.DataFrame]]:
+    """(rule, prepared pairs) at window 5 for the paper's band rule and for the depth rule before level 1
+    (a real prefix)."""
     from .protocol import prepare
 
     pairs = tables.get("avoiding_interventions")
     if pairs is None:
         return []
     df = prepare(pairs)
-    out = []
-    for rule in PROTOCOL_RULES:
-        at_rule = df[(df.decision_rule == rule) & (df.window == 5)]
-        for label, rows in _avoiding_settings(at_rule, methods):
-            step = rows.drop_duplicates("cluster").decision_step.median()
-            out.append((f"{label}, rule `{rule}` (median decision step {step:g})", rows))
-    return out
+    return [(rule, df[(df.decision_rule == rule) & (df.window == 5)]) for rule in PROTOCOL_RULES]
+
+
+def _rule_label(label: str, rule: str, rows: pd.DataFrame) -> str:
+    """The setting, the rule and where it decided (median decision step)."""
+    step = rows.drop_duplicates("cluster").decision_step.median()
+    return f"{label}, rule `{rule}` (median decision step {step:g})"
 
 
 def _intervention(tables, claim: Claim) -> list[Measured]:
     p = claim.params
     out = []
-    for label, rows in _protocol_pairs(tables, [p["method"]]):
-        g = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
-        if not g.empty:
-            out.append(_rate(claim, label, g, p["metric"], "state_id"))
+    for rule, at_rule in _protocol_rules(tables):
+        for label, rows in _avoiding_settings(at_rule, [p["method"]]):
+            g = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
+            if not g.empty:
+                out.append(_rate(claim, _rule_label(label, rule, rows), g, p["metric"], "state_id"))
     return out
 
 
@@ -290,17 +312,18 @@ def _intervention_difference(tables, claim: Claim) -> list[Measured]:
 
     p = claim.params
     out = []
-    for label, rows in _protocol_pairs(tables, [p["method"], p["other"]]):
-        a = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
-        b = rows[(rows.method == p["other"]) & (rows.intervention == p["other_intervention"])]
-        if a.empty or b.empty:
-            continue
-        why = comparability(a, b)
-        if why is not None:
-            out.append(Measured(label, None, "—", f"not comparable: {why}"))
-            continue
-        diff, interval = _difference(a, b, p["metric"], "state_id", f"scorecard/{claim.id}/{label}")
-        out.append(_direction(claim, label, diff, interval, _sides(a, b)))
+    for rule, at_rule in _protocol_rules(tables):
+        for setting, rows, a, b in _two_sides(at_rule, claim):
+            a, b = a[a.intervention == p["intervention"]], b[b.intervention == p["other_intervention"]]
+            if a.empty or b.empty:
+                continue
+            label = _rule_label(setting, rule, rows)
+            why = comparability(a, b)
+            if why is not None:
+                out.append(Measured(label, None, "—", f"not comparable: {why}"))
+                continue
+            diff, interval = _difference(a, b, p["metric"], "state_id", f"scorecard/{claim.id}/{label}")
+            out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
 
 
@@ -474,6 +497,7 @@ MEASURES = {
 }
 DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
                       "crossing_difference"}
+OTHER_PRESET_MEASURES = {"avoiding_success_difference", "intervention_difference"}
 NEEDS_PAPER = {"avoiding_success", "avoiding_entropy", "pusht_coverage", "intervention", "control_breadth",
                "control_free", "crossing"}
 
