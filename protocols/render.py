@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 from slfm_cli.core.checkpoint import Checkpoint
-from slfm_cli.core.config import ConfigError, with_defaults
+from slfm_cli.core.config import ConfigError, changed_keys, with_defaults
 from tasks.avoiding import AvoidingEnv
 
 from .intervene import intervention_kind, plan_branches
@@ -478,11 +478,7 @@ def check_table_checkpoint(ck: Checkpoint, meta: dict, table: Path) -> None:
     if isinstance(stored, dict):
         stored = with_defaults(stored)  # keys added since the table was made
     if stored is not None and stored != mine:
-        keys = sorted({f"{s}.{k}" for s in set(stored) | set(mine) if isinstance(stored.get(s), dict)
-                       for k in set(stored.get(s) or {}) | set(mine.get(s) or {})
-                       if (stored.get(s) or {}).get(k) != (mine.get(s) or {}).get(k)}
-                      | {s for s in set(stored) | set(mine) if not isinstance(stored.get(s), dict)
-                         and stored.get(s) != mine.get(s)})
+        keys = changed_keys(stored, mine) if isinstance(stored, dict) else []
         raise ConfigError(f"the checkpoint is not the run that made {table} (its config differs at "
                           f"{', '.join(keys[:4]) or 'some key'})")
 

@@ -283,3 +283,12 @@ def test_unreadable_toml_files(tmp_path):
         with pytest.raises(ConfigError, match=needle) as err:
             config.load_toml(path)
         assert "\n" not in str(err.value) and str(path) in str(err.value)
+
+
+def test_changed_keys_names_the_dotted_keys_two_configs_differ_at():
+    from slfm_cli.core.config import changed_keys
+
+    a = {"task": "avoiding", "train": {"epochs": 1000, "lr": 1e-3}, "model": {"hidden": [256, 256]}}
+    b = {"task": "avoiding", "train": {"epochs": 3000, "lr": 1e-3}, "model": {"hidden": [256]}, "env": {"x": 1}}
+    assert changed_keys(a, b) == ["env.x", "model.hidden", "train.epochs"]
+    assert changed_keys(a, a) == []

@@ -148,6 +148,7 @@ def test_a_checkpoint_of_another_run_is_refused(runs, tmp_path):
     result = runner.invoke(app, ["render", str(table), "--checkpoint", str(runs["fm"][0]), "--out",
                                  str(tmp_path / "v")])
     single_error(result, "not the run that made")
+    assert "differs at method" in result.output
     assert not list((tmp_path / "v").glob("*.mp4"))
 
 

@@ -246,6 +246,17 @@ def with_defaults(stored: dict[str, Any]) -> dict[str, Any]:
             else value for name, value in stored.items()}
 
 
+def changed_keys(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """The dotted keys ("train.epochs") at which two stored configs differ, sorted."""
+    def flat(value, prefix: str = "") -> dict[str, str]:
+        if isinstance(value, dict) and value:
+            return {k: v for key, item in value.items() for k, v in flat(item, f"{prefix}{key}.").items()}
+        return {prefix.rstrip("."): json.dumps(value, sort_keys=True)}
+
+    fa, fb = flat(a), flat(b)
+    return sorted(k for k in fa.keys() | fb.keys() if fa.get(k) != fb.get(k))
+
+
 def preset_of(config: dict[str, Any] | None, task_defaults: dict[str, Any], ignore: tuple[str, ...] = ()) -> str:
     """The preset whose model/loss/train values a stored config carries ("default" or a preset
     name), so tables made before configs named their preset are labelled too. A config that

@@ -12,7 +12,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..core.config import preset_of, with_defaults
+from ..core.config import changed_keys, preset_of, with_defaults
 from ..core.provenance import PINNED
 from ..core.tables import META_KEY, TableError, read_table
 
@@ -218,12 +218,6 @@ def _training_setting(config) -> dict:
     return setting
 
 
-def _flat(value, prefix: str = "") -> dict:
-    if isinstance(value, dict) and value:
-        return {k: v for key, item in value.items() for k, v in _flat(item, f"{prefix}{key}.").items()}
-    return {prefix.rstrip("."): json.dumps(value, sort_keys=True)}
-
-
 def _check_one_setting_per_row(kind: str, tables: list[_Table]) -> None:
     """Tables whose rows share a report row (same labels and method) were trained with one setting."""
     first: dict[tuple, tuple[_Table, dict]] = {}
@@ -234,8 +228,7 @@ def _check_one_setting_per_row(kind: str, tables: list[_Table]) -> None:
             group = tuple(zip(labels, map(str, row), strict=True))
             other = first.setdefault(group, (t, setting))
             if other[1] != setting:
-                a, b = _flat(other[1]), _flat(setting)
-                changed = sorted(k for k in a.keys() | b.keys() if a.get(k) != b.get(k))
+                changed = changed_keys(other[1], setting)
                 raise TableError(f"report: {other[0].path} and {t.path} are {kind} tables of one report row "
                                  f"({', '.join(f'{k}={v}' for k, v in group)}) trained with different settings "
                                  f"({', '.join(changed[:4])}{', ...' if len(changed) > 4 else ''}); report them "
