@@ -247,6 +247,9 @@ def test_other_preset_reads_the_other_side_at_its_own_training_length():
     assert rows.verdict.tolist() == ["direction reversed"] and rows.ours.iloc[0].startswith("-0.150")
     assert "(3 / 2 seeds)" in rows.ours.iloc[0]
     assert verdicts({"avoiding_episodes": episodes("slfm", 0.8)}, own)[0].startswith("not measured")
+    # SL-FM's other preset is another recipe, not this one trained shorter: no row for it
+    with_paper = pd.concat([tables["avoiding_episodes"], episodes("slfm", 0.9).assign(preset="paper")])
+    assert score({"avoiding_episodes": with_paper}, [own]).setting.tolist() == rows.setting.tolist()
     handle = pairs("slfm", "change_handle", 0.9, 0.0, rule="depth>=-0.15", step=12)
     noise = pairs("dp", "noise_resample", 0.5, 0.0, rule="depth>=-0.15", step=14).assign(preset=longer)
     contrast = claim("intervention_difference", method="slfm", intervention="change_handle", other="dp",

@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from ..core.tables import TableError
-from .common import two_level_bootstrap, write_text
+from .common import base_preset, two_level_bootstrap, write_text
 
 CLAIMS_FILE = Path(__file__).with_name("claims.toml")
 AVOIDING_SETTINGS = (("d3il", "paper"), ("d3il", "cpu"))  # the point mass stands in only where these are empty
@@ -165,9 +165,10 @@ def _avoiding_settings(df: pd.DataFrame, methods: list[str]) -> list[tuple[str, 
 
 def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, pd.DataFrame, pd.DataFrame]]:
     """(label, the setting's rows, the claim's method's rows, the other method's rows) per setting. Both sides
-    share the setting, unless the claim names `other_preset`: then the other side is that preset on the same
-    backend, so each method is scored at its own training length (Diffusion Policy needs about three times
-    FM's epochs)."""
+    share the setting, unless the claim names `other_preset`: then the claim's method is read at that preset's
+    base (`cpu` for `cpu + train.epochs=5000`) and the other at the preset itself on the same backend, so each
+    method is scored at its own training length of one recipe (Diffusion Policy needs about five times FM's
+    epochs)."""
     method, other = claim.params["method"], claim.params["other"]
     other_preset = claim.params.get("other_preset")
     if other_preset is None:
@@ -176,6 +177,8 @@ def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, 
     base = df[df.l3_radius == 0.025] if "l3_radius" in df.columns else df
     out = []
     for label, rows in _avoiding_settings(df, [method]):
+        if rows.preset.iloc[0] != base_preset(other_preset):
+            continue
         b = base[(base.backend == rows.backend.iloc[0]) & (base.preset == other_preset) & (base.method == other)]
         if not b.empty:
             out.append((f"{label}; `{other}` at preset `{other_preset}`", rows, rows[rows.method == method], b))
