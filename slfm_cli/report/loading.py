@@ -335,8 +335,10 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
         raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
     try:
         execute_steps = int(config.get("data", {}).get("execute_steps", 1))
-        preset = _preset(config, AvoidingTask().defaults())
-        recipe_preset, epochs = _recipe_parts(config, AvoidingTask().defaults())
+        defaults = AvoidingTask().defaults()
+        preset = _preset(config, defaults)
+        # a deployment's training length beside its preset (the training-length curve)
+        recipe = _recipe_parts(config, defaults) if "episode" in df.columns else None
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
     df = df.copy()
@@ -346,8 +348,8 @@ def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None)
         df["l3_radius"] = meta.get("l3_radius", 0.025)
     df["preset"] = preset
     df["execute_steps"] = execute_steps
-    if "episode" in df.columns:  # a deployment: its training length beside the preset (the training-length curve)
-        df["recipe_preset"], df["epochs"] = recipe_preset, epochs
+    if recipe is not None:
+        df["recipe_preset"], df["epochs"] = recipe
     timing = meta.get("timing")
     if "episode" in df.columns and isinstance(timing, dict) and isinstance(timing.get("total_s"), (int, float)):
         # a deployment's wall time, shared out over its episodes (the sensitivity table's cost per 480 rollouts)
