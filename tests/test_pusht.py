@@ -354,7 +354,7 @@ def test_training_length_section_on_planted_runs(tmp_path):
     from slfm_cli.report.pusht import training_length_section
 
     rows = [{"method": m, "recipe_preset": "cpu", "epochs": e, "seed": s, "episode": i,
-             "max_coverage": cov + 0.01 * s, "success": cov > 0.8}
+             "max_coverage": cov + 0.01 * s, "success": cov > 0.8, "machine": "AMD EPYC (AVX512)"}
             for m, curve in (("dp", {200: 0.6, 1000: 0.8}), ("fm", {200: 0.8}))
             for e, cov in curve.items() for s in ((0, 1) if e == 200 else (0,)) for i in range(4)]
     text = training_length_section(pd.DataFrame(rows), tmp_path)

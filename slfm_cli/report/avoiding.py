@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 
 from ..core.methods import label as method_label
-from .common import BACKEND_LABELS, GROUP, save_figure
+from .common import BACKEND_LABELS, GROUP, save_figure, training_length_figure
 
 # The paper's "D3IL Avoiding results" table: (success, route entropy).
 PAPER_AVOIDING = {
@@ -153,41 +153,10 @@ def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
                          f"{len(e)} | {_fmt(e.success.to_numpy())} | {values} | {_fmt(e.entropy.to_numpy())} | "
                          f"{'; '.join(sorted(e.machine.unique()))} | {'—' if paper is None else f'{paper[0]:.3f}'} |")
     figure = out / "avoiding_training_length.png"
-    _training_length_figure(curves, figure)
+    training_length_figure([(f"{method_label(method)} ({preset}, {backend})", g,
+                             PAPER_AVOIDING.get(method, (None, None))) for (backend, _, preset, method), g in curves],
+                           [("success", "success"), ("entropy", "route entropy (normalised)")], figure)
     lines += ["", "Success and route entropy against epochs: one line per training seed and CPU kind (a line joins "
               "only the lengths of one run); dashed: the paper's number.", "",
               f"![Avoiding success against training length]({figure.name})"]
     return "\n".join(lines)
-
-
-def _training_length_figure(curves, target: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    colours = plt.get_cmap("tab10")
-    markers = "osd^v<>"
-    kinds = sorted({m for _, g in curves for m in g.machine})
-    for i, ((backend, _, preset, method), g) in enumerate(curves):
-        colour = colours(i % 10)
-        for j, ((machine, _), run) in enumerate(g.sort_values("epochs").groupby(["machine", "seed"])):
-            marker = markers[kinds.index(machine) % len(markers)]
-            for ax, column in zip(axes, ("success", "entropy"), strict=True):
-                ax.plot(run.epochs, run[column], color=colour, marker=marker, ms=4, lw=1.0,
-                        label=f"{method_label(method)} ({preset}, {backend})" if j == 0 else None)
-        paper = PAPER_AVOIDING.get(method)
-        for ax, value in zip(axes, paper or (), strict=False):
-            if value is not None:
-                ax.axhline(value, color=colour, ls="--", lw=0.8)
-    for ax, name in zip(axes, ("success", "route entropy (normalised)"), strict=True):
-        ax.set_xscale("log")
-        ax.set_xlabel("training epochs")
-        ax.set_ylabel(name)
-        ax.set_ylim(0, 1)
-    axes[0].legend(fontsize=7)
-    if len(kinds) > 1:
-        axes[1].set_title("markers: " + ", ".join(f"{markers[k % len(markers)]} {m}" for k, m in enumerate(kinds)),
-                          fontsize=6)
-    save_figure(fig, target)

@@ -97,3 +97,41 @@ def write_text(target: Path, text: str) -> None:
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def training_length_figure(curves: list[tuple[str, pd.DataFrame, tuple]], panels: list[tuple[str, str]],
+                           target: Path) -> None:
+    """Metrics against training epochs: one panel per (column, axis label), one colour per curve (label,
+    per-seed rows with `epochs`, `seed`, `machine` and the columns, the paper's value per panel or None), one
+    line per seed *and* CPU kind: a seed retrained on another kind is another run, so its lengths are not
+    joined to the first run's (and a mean line would join means over different seed sets)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4), squeeze=False)
+    axes = axes[0]
+    colours = plt.get_cmap("tab10")
+    markers = "osd^v<>"
+    kinds = sorted({m for _, g, _ in curves for m in g.machine})
+    for i, (label, g, paper) in enumerate(curves):
+        colour = colours(i % 10)
+        for j, ((machine, _), run) in enumerate(g.sort_values("epochs").groupby(["machine", "seed"])):
+            marker = markers[kinds.index(machine) % len(markers)]
+            for ax, (column, _) in zip(axes, panels, strict=True):
+                ax.plot(run.epochs, run[column], color=colour, marker=marker, ms=4, lw=1.0,
+                        label=label if j == 0 else None)
+        for ax, value in zip(axes, paper, strict=True):
+            if value is not None:
+                ax.axhline(value, color=colour, ls="--", lw=0.8)
+    for ax, (_, name) in zip(axes, panels, strict=True):
+        ax.set_xscale("log")
+        ax.set_xlabel("training epochs")
+        ax.set_ylabel(name)
+        ax.set_ylim(0, 1)
+    axes[0].legend(fontsize=7)
+    if len(kinds) > 1:
+        axes[-1].set_title("markers: " + ", ".join(f"{markers[k % len(markers)]} {m}" for k, m in enumerate(kinds)),
+                           fontsize=6)
+    save_figure(fig, target)

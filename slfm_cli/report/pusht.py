@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .common import interval, save_figure
+from .common import interval, save_figure, training_length_figure
 
 # The paper's PushT column (mean max coverage)
 PAPER_PUSHT = {"fm": 0.801, "cpd": 0.814, "mm-fm": 0.279, "modal-coupling": 0.839, "z-field": 0.833, "slfm": 0.852}
@@ -180,7 +180,7 @@ def branch_figure(pairs: pd.DataFrame, target: Path, n_states: int = 4, horizon:
 def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
     """Mean max coverage against training epochs, for every method and preset trained to two or more
     lengths: is the PushT column measured at convergence? Empty when no method has two lengths."""
-    per_seed = (episodes.groupby(["method", "recipe_preset", "epochs", "seed"])
+    per_seed = (episodes.groupby(["method", "recipe_preset", "epochs", "seed", "machine"])
                 .agg(coverage=("max_coverage", "mean"), success=("success", "mean")).reset_index())
     curves = [(key, g) for key, g in per_seed.groupby(["method", "recipe_preset"]) if g.epochs.nunique() >= 2]
     if not curves:
@@ -200,32 +200,10 @@ def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
             lines.append(f"| {method} | {preset} | {epochs} | {len(e)} | {_spread(e.coverage.to_numpy())} | {values} | "
                          f"{_spread(e.success.to_numpy())} | {'n/a' if paper is None else f'{paper:.3f}'} |")
     figure = out / "pusht_training_length.png"
-    _training_length_figure(curves, figure)
-    lines += ["", "Mean max coverage against epochs (one line per training seed, so a length with fewer seeds is "
-              "compared seed by seed; dashed: the paper's number).",
+    training_length_figure([(f"{method} ({preset})", g, (PAPER_PUSHT.get(method),)) for (method, preset), g in curves],
+                           [("coverage", "mean max coverage")], figure)
+    lines += ["", "Mean max coverage against epochs (one line per training seed and CPU kind, so a length with fewer "
+              "seeds is compared seed by seed and a seed retrained on another kind is not joined to the first run; "
+              "dashed: the paper's number).",
               "", f"![PushT coverage against training length]({figure.name})"]
     return "\n".join(lines)
-
-
-def _training_length_figure(curves, target: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    colours = plt.get_cmap("tab10")
-    for i, ((method, preset), g) in enumerate(curves):
-        colour = colours(i % 10)
-        # one line per seed: a mean line would join means over different seed sets when a length has fewer
-        for j, (_, run) in enumerate(g.sort_values("epochs").groupby("seed")):
-            ax.plot(run.epochs, run.coverage, color=colour, marker="o", ms=4, lw=1.0,
-                    label=f"{method} ({preset})" if j == 0 else None)
-        if method in PAPER_PUSHT:
-            ax.axhline(PAPER_PUSHT[method], color=colour, ls="--", lw=0.8)
-    ax.set_xscale("log")
-    ax.set_xlabel("training epochs")
-    ax.set_ylabel("mean max coverage")
-    ax.set_ylim(0, 1)
-    ax.legend(fontsize=7)
-    save_figure(fig, target)
