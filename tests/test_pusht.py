@@ -354,12 +354,13 @@ def test_training_length_section_on_planted_runs(tmp_path):
     from slfm_cli.report.pusht import training_length_section
 
     rows = [{"method": m, "recipe_preset": "cpu", "epochs": e, "seed": s, "episode": i,
-             "max_coverage": cov + 0.01 * s, "success": cov > 0.8, "machine": "AMD EPYC (AVX512)"}
+             "max_coverage": cov + 0.01 * s, "success": cov > 0.8,
+             "machine": "AMD EPYC (AVX512)" if e == 200 else "Intel Xeon (AVX512)"}
             for m, curve in (("dp", {200: 0.6, 1000: 0.8}), ("fm", {200: 0.8}))
             for e, cov in curve.items() for s in ((0, 1) if e == 200 else (0,)) for i in range(4)]
     text = training_length_section(pd.DataFrame(rows), tmp_path)
-    assert "| dp | cpu | 200 | 2 | 0.605 ± 0.007 | 0.600 (s0), 0.610 (s1) |" in text
-    assert "| dp | cpu | 1000 | 1 | 0.800 | 0.800 (s0) |" in text
+    assert "| dp | cpu | 200 | 2 | 0.605 ± 0.007 | 0.600 (s0), 0.610 (s1) | 0.000 ± 0.000 | AMD EPYC (AVX512) |" in text
+    assert "| dp | cpu | 1000 | 1 | 0.800 | 0.800 (s0) | 0.000 | Intel Xeon (AVX512) |" in text
     assert "| fm |" not in text  # one length only: no curve
     assert (tmp_path / "pusht_training_length.png").is_file()
     assert training_length_section(pd.DataFrame(rows)[lambda d: d.method == "fm"], tmp_path / "none") == ""

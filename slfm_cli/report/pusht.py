@@ -190,15 +190,17 @@ def training_length_section(episodes: pd.DataFrame, out: Path) -> str:
              "The same method and preset trained for different numbers of epochs (a longer run continues the "
              "shorter one: the learning rate is constant, so epoch N of a 2000-epoch run is epoch N of a "
              "200-epoch run). Mean max coverage, mean ± s.d. over the seeds at each length (per-seed values "
-             "beside); Paper: its PushT column, whose training length the paper does not give.", "",
-             "| Method | Preset | Epochs | Seeds | Mean max coverage | Per seed | Success | Paper |",
-             "|---|---|---|---|---|---|---|---|"]
+             "beside, with the CPU kind each was trained on: another kind trains other weights); Paper: its PushT "
+             "column, whose training length the paper does not give.", "",
+             "| Method | Preset | Epochs | Seeds | Mean max coverage | Per seed | Success | Trained on | Paper |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for (method, preset), g in curves:
         paper = PAPER_PUSHT.get(method)
         for epochs, e in g.groupby("epochs"):
             values = ", ".join(f"{v:.3f} (s{int(s)})" for s, v in zip(e.seed, e.coverage, strict=True))
             lines.append(f"| {method} | {preset} | {epochs} | {len(e)} | {_spread(e.coverage.to_numpy())} | {values} | "
-                         f"{_spread(e.success.to_numpy())} | {'n/a' if paper is None else f'{paper:.3f}'} |")
+                         f"{_spread(e.success.to_numpy())} | {'; '.join(sorted(e.machine.unique()))} | "
+                         f"{'n/a' if paper is None else f'{paper:.3f}'} |")
     figure = out / "pusht_training_length.png"
     training_length_figure([(f"{method} ({preset})", g, (PAPER_PUSHT.get(method),)) for (method, preset), g in curves],
                            [("coverage", "mean max coverage")], figure)
