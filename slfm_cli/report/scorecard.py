@@ -148,9 +148,14 @@ def _spread_text(per_seed: np.ndarray, interval: tuple[float, float] | None, dig
 
 
 # --- settings ---------------------------------------------------------------------------------------------
+def _released_geometry(df: pd.DataFrame) -> pd.DataFrame:
+    """The rows at D3IL's released level-3 radius (0.025), the geometry every Avoiding claim is scored at."""
+    return df[df.l3_radius == 0.025] if "l3_radius" in df.columns else df
+
+
 def _avoiding_settings(df: pd.DataFrame, methods: list[str]) -> list[tuple[str, pd.DataFrame]]:
     """(label, rows) per setting at which every method of the claim has rows."""
-    base = df[df.l3_radius == 0.025] if "l3_radius" in df.columns else df
+    base = _released_geometry(df)
     out = []
     for backend, preset in AVOIDING_SETTINGS:
         rows = base[(base.backend == backend) & (base.preset == preset)]
@@ -174,7 +179,7 @@ def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, 
     if other_preset is None:
         return [(label, rows, rows[rows.method == method], rows[rows.method == other])
                 for label, rows in _avoiding_settings(df, [method, other])]
-    base = df[df.l3_radius == 0.025] if "l3_radius" in df.columns else df
+    base = _released_geometry(df)
     out = []
     for label, rows in _avoiding_settings(df, [method]):
         if rows.preset.iloc[0] != base_preset(other_preset):
