@@ -34,13 +34,15 @@ class Intervention:
 
     handle >= 0 forces z; noise_branch > 0 draws the source noise inside the window from
     a branch-specific stream (FM's noise-resampling intervention). Outside the window
-    every row draws from the shared streams.
+    every row draws from the shared streams. With `zero_noise` the forced calls inside the window
+    take the handle's mean (source noise 0), as an OpenLoopSchedule's `zero_noise` does.
     """
 
     first_call: np.ndarray  # (n,) int
     window: int
     handle: np.ndarray  # (n,) int, -1 = free
     noise_branch: np.ndarray  # (n,) int, 0 = shared stream
+    zero_noise: bool = False
 
 
 class HandleSchedule(Protocol):
@@ -173,7 +175,10 @@ class Rollouts:
             for b in np.unique(branch[inside & (branch > 0)]):
                 sel = inside & (branch == b)
                 eps[sel] = rng.normal(self.seed, ep[sel], call[sel], f"{NOISE}/branch{b}", policy.noise_dim)
-            forced = torch.from_numpy(np.where(inside, intervention.handle[rows], -1).astype(np.int64))
+            forced_rows = np.where(inside, intervention.handle[rows], -1).astype(np.int64)
+            if intervention.zero_noise:
+                eps[forced_rows >= 0] = 0.0
+            forced = torch.from_numpy(forced_rows)
         if schedule is not None:
             live = np.zeros(len(state.calls), dtype=bool)
             live[rows] = True

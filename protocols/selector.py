@@ -9,10 +9,11 @@ reward is 1 when the episode ends successfully on the target route, else 0 (give
 gymnasium.Env of one episode on top of it, for any RL library. Observation: the policy's own
 state (its normalised observation history, the numbers the policy network reads) followed by
 the target route one-hot (24) and the slot index one-hot (`slots`). Action: Discrete(K), the
-handle. Streams stay keyed by (seed, episode, call, purpose): an episode's free sampling,
-noise and outcome depend only on its stream episode id and the chosen handles, so a selector
-evaluated twice on the same episodes gets the same rollouts, and the stream episode ids of
-training and evaluation can be kept apart exactly as `slfm control` keeps fit and test apart.
+handle; with `zero_noise` the scheduled calls take its mean (`slfm control --source-noise zero`).
+Streams stay keyed by (seed, episode, call, purpose): an episode's free sampling, noise and
+outcome depend only on its stream episode id and the chosen handles, so a selector evaluated
+twice on the same episodes gets the same rollouts, and the stream episode ids of training and
+evaluation can be kept apart exactly as `slfm control` keeps fit and test apart.
 """
 
 from __future__ import annotations
@@ -33,12 +34,13 @@ class SelectorBatch:
     """N selector episodes on one batch environment; every row decides at the same slots."""
 
     def __init__(self, ck: Checkpoint, physics, seed: int, every: int = 5, slots: int = 4,
-                 targets: tuple[str, ...] = ALL_ROUTES):
+                 targets: tuple[str, ...] = ALL_ROUTES, zero_noise: bool = False):
         if not ck.policy.has_handles:
             raise ConfigError(f"method '{ck.cfg.method}' has no handles to select")
         if every < 1 or slots < 1:
             raise ConfigError("every and slots must be >= 1")
         self.ck, self.physics, self.seed, self.every, self.slots = ck, physics, seed, every, slots
+        self.zero_noise = zero_noise
         self.targets = tuple(targets)
         self.n_handles = ck.policy.n_handles
         self.obs_size = ck.obs_norm.mean.shape[0]  # obs_history x obs_dim, as the policy reads it
@@ -71,7 +73,7 @@ class SelectorBatch:
         start = state.calls.copy()
         last = slot >= self.slots - 1
         iv = Intervention(first_call=start, window=self.every, handle=np.asarray(handles, dtype=np.int64),
-                          noise_branch=np.zeros(len(start), dtype=np.int64))
+                          noise_branch=np.zeros(len(start), dtype=np.int64), zero_noise=self.zero_noise)
         stop = np.where(last, np.iinfo(np.int64).max, start + self.every)
         return runner.run(state, intervention=iv, stop_at_call=stop)
 
@@ -90,11 +92,12 @@ class HandleSelectorEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, ck: Checkpoint, physics, seed: int = 0, every: int = 5, slots: int = 4,
-                 targets: tuple[str, ...] = ALL_ROUTES, episodes: tuple[int, int] = (0, 1_000_000)):
+                 targets: tuple[str, ...] = ALL_ROUTES, episodes: tuple[int, int] = (0, 1_000_000),
+                 zero_noise: bool = False):
         super().__init__()
         if not 0 <= episodes[0] < episodes[1]:
             raise ConfigError(f"episodes must be a range [A, B) with 0 <= A < B, got {episodes}")
-        self.batch = SelectorBatch(ck, physics, seed, every, slots, targets)
+        self.batch = SelectorBatch(ck, physics, seed, every, slots, targets, zero_noise)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.batch.size,), np.float32)
         self.action_space = gym.spaces.Discrete(self.batch.n_handles)
         self.episodes = episodes

@@ -8,8 +8,9 @@
 3. PPO on `SelectorVecEnv`: N selector episodes advancing together on one batch environment; a
    finished row restarts at once with the next stream episode id of the training range, its
    target drawn from the named target stream.
-4. Evaluation: the deterministic selector (most probable handle) on the held-out test episodes,
-   every target on every test episode, beside the elites' open-loop schedules on the same streams.
+4. Evaluation: the deterministic selector (most probable handle) on the held-out test episodes and
+   on the fit episodes (its in-sample score), every target on every episode, beside the elites'
+   open-loop schedules on the same streams.
 """
 
 from __future__ import annotations
@@ -170,7 +171,7 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
 
     sb3, _ = _sb3()
     t0 = time.perf_counter()
-    batch = SelectorBatch(ck, physics, cfg.seed, cfg.every, cfg.slots)
+    batch = SelectorBatch(ck, physics, cfg.seed, cfg.every, cfg.slots, zero_noise=cfg.source_noise == "zero")
     open_loop = control(ck, ControlConfig(**{**cfg.to_dict(), "search": warm_start}), physics)
     t_search = time.perf_counter() - t0
     elites = {row.target: np.array([int(c) for c in row.schedule]) for row in open_loop.itertuples()}
@@ -195,17 +196,21 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
         with torch.no_grad():
             return model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs.argmax(-1).numpy()
 
-    test = np.arange(*cfg.test_episodes)
-    t_ids = np.repeat(np.array([batch.targets.index(t) for t in cfg.targets]), len(test))
-    reward, routes, _, _ = play(batch, greedy, np.tile(test, len(cfg.targets)), t_ids)
+    def score(episodes: np.ndarray):  # the greedy selector on every (target, episode) row, per target
+        ids = np.repeat(np.array([batch.targets.index(t) for t in cfg.targets]), len(episodes))
+        reward, routes, _, _ = play(batch, greedy, np.tile(episodes, len(cfg.targets)), ids)
+        return [(reward[i * len(episodes):(i + 1) * len(episodes)], routes[i * len(episodes):(i + 1) * len(episodes)])
+                for i in range(len(cfg.targets))]
+
+    # in-sample: the selector's own success on the fit streams (the elites' is kept beside it)
+    tested, fitted = score(np.arange(*cfg.test_episodes)), score(fit)
     rows = []
-    for i, target in enumerate(cfg.targets):
-        mine = slice(i * len(test), (i + 1) * len(test))
+    for target, (reward, routes), (fit_reward, _) in zip(cfg.targets, tested, fitted, strict=True):
         base = open_loop[open_loop.target == target].iloc[0].to_dict()
         rows.append({**base, "search": f"ppo (warm start: {warm_start})", "open_loop_schedule": base["schedule"],
-                     "open_loop_test_success": base["test_success"], "schedule": "closed loop",
-                     "test_success": float(reward[mine].mean()),
-                     "test_routes": pd.Series(routes[mine]).value_counts().to_json(),
+                     "open_loop_test_success": base["test_success"], "open_loop_fit_success": base["fit_success"],
+                     "schedule": "closed loop", "test_success": float(reward.mean()),
+                     "fit_success": float(fit_reward.mean()), "test_routes": pd.Series(routes).value_counts().to_json(),
                      **NO_PATH})  # the open-loop schedule's path is not the selector's
     timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy,
               "total_s": time.perf_counter() - t0}

@@ -672,7 +672,8 @@ def control(
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     source_noise: Annotated[str, typer.Option(
         help="stream (scheduled calls draw their source noise, as free sampling) | zero (they take the forced "
-             "handle's mean: a fully scheduled rollout is the same on every stream).")] = "stream",
+             "handle's mean, in the searches and the PPO selector alike: a fully scheduled rollout is the same on "
+             "every stream).")] = "stream",
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -704,8 +705,6 @@ def control(
             raise ConfigError(f"--search must be one of {', '.join(SEARCHES)}, ppo, got '{search}'")
         if source_noise not in SOURCE_NOISE:
             raise ConfigError(f"--source-noise must be one of {', '.join(SOURCE_NOISE)}, got '{source_noise}'")
-        if source_noise == "zero" and search == "ppo":
-            raise ConfigError("--source-noise zero is for the open-loop searches (exhaustive, cem)")
         if warm_start not in SEARCHES:
             raise ConfigError(f"--warm-start must be one of {', '.join(SEARCHES)}, got '{warm_start}'")
         if not (1 <= ppo_envs <= 4096 and ppo_envs <= ppo_steps <= 10_000_000):

@@ -144,6 +144,11 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
     assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line and "| 4 x 5 | stream | 16 |" in line
     assert "| 22/24 | 23/24 |" in line  # in-sample: the fit streams' success at the same bar
     assert "control_routes.png" not in text  # tables without paths draw no figure
+    # a form not measured (fit_success missing, as the report reads a PPO table without the selector's own
+    # fit score) shows no in-sample count rather than 0
+    unmeasured = rows.assign(search="ppo (warm start: exhaustive)", fit_success=np.nan)
+    line = next(x for x in control_section(unmeasured, Path("unused")).splitlines() if x.startswith("| SL-FM |"))
+    assert "| 22/24 | — |" in line
 
 
 def test_control_report_draws_one_path_per_reached_route(tmp_path):
@@ -163,8 +168,7 @@ def test_control_report_draws_one_path_per_reached_route(tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (["--targets", "013,9xx"], "unknown route"), (["--every", "0"], "--every"),
     (["--fit-episodes", "0-40", "--test-episodes", "30-70"], "overlap"), (["--search", "bfs"], "--search"),
-    (["--elites", "9", "--population", "4"], "--elites"), (["--source-noise", "half"], "--source-noise"),
-    (["--search", "ppo", "--source-noise", "zero"], "open-loop searches")])
+    (["--elites", "9", "--population", "4"], "--elites"), (["--source-noise", "half"], "--source-noise")])
 def test_cli_control_errors(runs, tmp_path, args, needle):
     from cli_errors import single_error
     from typer.testing import CliRunner

@@ -187,6 +187,10 @@ def test_control_breadth_counts_targets_reached_on_held_out_streams_and_in_sampl
     both = score({"avoiding_control": pd.concat([rows, zero])}, [claim("control_breadth", 0.917, method="slfm",
                                                                       targets=24)])
     assert len(both) == 4 and both.setting.str.contains("source noise zero").sum() == 2
+    # a form the table does not measure (fit_success missing) gets no in-sample row, never a 0
+    unmeasured = score({"avoiding_control": rows.assign(fit_success=np.nan)},
+                       [claim("control_breadth", 0.917, method="slfm", targets=24)])
+    assert len(unmeasured) == 1 and "held-out" in unmeasured.setting.iloc[0]
 
 
 def test_not_measured_rows_say_why():

@@ -57,6 +57,23 @@ def test_a_played_schedule_is_the_open_loop_schedule(cks, physics):
         assert 1 <= decisions <= 3
 
 
+def test_with_zero_source_noise_a_played_schedule_is_the_deterministic_open_loop_one(cks, physics):
+    """The selector forces the handle's mean as `slfm control --source-noise zero` does: the same rollout as
+    the open-loop schedule, and, with the slots past any episode's end, the same on every stream."""
+    schedule = [0, 1, 2, 3] * 13  # 52 slots x 5 calls
+    env = HandleSelectorEnv(cks["slfm"], physics, slots=len(schedule), zero_noise=True)
+    traces = []
+    for episode in (0, 7):
+        trace, reward, info, _ = play(env, episode, schedule, target="012")
+        ref = rollout_schedules(cks["slfm"], physics, 0, np.array([schedule]), np.array([episode]), every=5,
+                                zero_noise=True)
+        assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
+        traces.append(trace)
+    np.testing.assert_array_equal(traces[0], traces[1])
+    drawn = HandleSelectorEnv(cks["slfm"], physics, slots=len(schedule))
+    assert not np.array_equal(play(drawn, 0, schedule)[0], play(drawn, 7, schedule)[0])
+
+
 def test_same_episode_and_actions_give_the_same_trace(cks, physics):
     env = HandleSelectorEnv(cks["slfm"], physics)
     a = play(env, 5, [1, 2, 3, 0])
@@ -114,5 +131,25 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
     assert t.target.tolist() == ["000", "012"] and (t.schedule == "closed loop").all()
     assert {"open_loop_schedule", "open_loop_test_success"} <= set(t.columns)
     assert t.search.str.startswith("ppo").all() and t.test_success.between(0, 1).all()
+    # the PPO selector over the deterministic source: its scheduled calls take the handle's mean, so with the
+    # slots past the episode's end every held-out stream gives one rollout (success 0 or 1 per target)
+    zero = runner.invoke(app, [*args, "--every", "5", "--slots", "50", "--source-noise", "zero", "--warm-start",
+                               "cem", "--population", "4", "--elites", "2", "--iterations", "1",
+                               "--out", str(tmp_path / "z")])
+    assert zero.exit_code == 0, zero.output
+    z, meta = read_table(tmp_path / "z" / "avoiding_control-slfm-s0-ppo-slots50-noise-zero-fit0-1.parquet")
+    assert meta["control"]["source_noise"] == "zero" and (z.source_noise == "zero").all()
+    assert set(z.test_success) <= {0.0, 1.0} and set(z.open_loop_test_success) <= {0.0, 1.0}
+    # in-sample is the selector's own score on the fit streams; a table made before that column holds the
+    # elites' there, and the report reads it as not measured
+    import pyarrow.parquet as pq
+
+    from slfm_cli.report.loading import collect
+
+    assert (collect([tmp_path / "z"])["avoiding_control"].fit_success == z.fit_success).all()
+    legacy = tmp_path / "legacy" / "avoiding_control-slfm-s0-ppo-slots50-noise-zero-fit0-1.parquet"
+    legacy.parent.mkdir()
+    pq.write_table(pq.read_table(tmp_path / "z" / legacy.name).drop(["open_loop_fit_success"]), legacy)
+    assert collect([legacy.parent])["avoiding_control"].fit_success.isna().all()
     bad = runner.invoke(app, [*args, "--warm-start", "random", "--out", str(tmp_path / "c")])
     assert bad.exit_code == 1 and "--warm-start must be one of" in bad.output

@@ -39,14 +39,15 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
             for _, s in g.groupby("seed"):
                 order = s.sort_values("free_success", ascending=False, kind="stable")
                 reached = order.test_success >= REACHED
-                per_seed.append({"reached": reached.sum(), "in_sample": (s.fit_success >= REACHED).sum(),
+                in_sample = np.nan if s.fit_success.isna().any() else (s.fit_success >= REACHED).sum()
+                per_seed.append({"reached": reached.sum(), "in_sample": in_sample,
                                  "targets": len(s), "test": s.test_success.mean(),
                                  "fit": s.fit_success.mean(), "free": s.free_success.mean(),
                                  **{n: reached.iloc[:n].mean() if len(s) >= n else np.nan for n in PAPER_BREADTH}})
             p = pd.DataFrame(per_seed)
             breadth = " / ".join("—" if p[n].isna().all() else f"{p[n].mean():.3f}" for n in PAPER_BREADTH)
-            reached_cell, in_sample_cell = (", ".join(f"{int(r)}/{int(t)}" for r, t in zip(p[c], p.targets,
-                                                                                         strict=True))
+            reached_cell, in_sample_cell = (", ".join("—" if np.isnan(r) else f"{int(r)}/{int(t)}"
+                                                      for r, t in zip(p[c].astype(float), p.targets, strict=True))
                                             for c in ("reached", "in_sample"))
             fmt = lambda v: "—" if np.isnan(v) else f"{v:.3f}"  # noqa: E731
             searched = search != "none"

@@ -121,6 +121,10 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
                 df = _label_pusht_rows(df, meta, path)
             if kind == "avoiding_control" and "source_noise" not in df.columns:
                 df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
+            if kind == "avoiding_control" and "open_loop_fit_success" not in df.columns:
+                # a PPO table made before its selector was scored on the fit streams holds the elites' fit
+                # score there: the selector's in-sample score is not measured
+                df = df.assign(fit_success=df.fit_success.where(~df.search.str.startswith("ppo")))
             df = _provenance_labels(df, meta)
             found.setdefault(kind, []).append(_Table(path, kind, df, meta, _row_keys(kind, df, meta)))
     if not found:

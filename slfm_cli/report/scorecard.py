@@ -430,7 +430,7 @@ def _control_breadth(tables, claim: Claim) -> list[Measured]:
             values, seeds, units = [], [], []
             for seed, s in g.groupby("seed"):
                 order = s.sort_values("free_success", ascending=False, kind="stable").iloc[:n]
-                if len(order) < n:
+                if len(order) < n or order[column].isna().any():  # too few targets, or the form not measured
                     continue
                 values += list((order[column] >= REACHED).astype(float))
                 seeds += [seed] * n
