@@ -262,3 +262,37 @@ def test_other_preset_reads_the_other_side_at_its_own_training_length():
     assert rows.verdict.tolist() == ["reproduced"] and rows.ours.iloc[0].startswith("+0.400")
     assert rows.setting.iloc[0] == (f"D3IL Panda, preset `cpu`; `dp` at preset `{longer}`, rule `depth>=-0.15` "
                                     "(median decision step 12)")
+
+
+def _point(rate: float, preset: str, seeds=(0,)) -> pd.DataFrame:
+    return episodes("slfm", rate, seeds=seeds).assign(preset=preset)
+
+
+def test_sensitivity_difference_compares_two_values_of_one_key_on_the_seeds_they_share():
+    base = _point(0.85, "cpu", seeds=(0, 1, 2))
+    floors = [_point(0.60, "cpu + loss.alpha=0"), _point(0.90, "cpu + loss.alpha=0.1")]
+    tables = {"avoiding_episodes": pd.concat([base, *floors], ignore_index=True)}
+    rows = score(tables, [claim("sensitivity_difference", method="slfm", key="loss.alpha", higher=["0.1", "0.25"],
+                                lower="0")])
+    assert rows.setting.tolist() == ["D3IL Panda, preset `cpu`, `loss.alpha` 0.1 vs 0",
+                                     "D3IL Panda, preset `cpu`, `loss.alpha` 0.25 vs 0"]
+    assert (rows.verdict == "reproduced").all()
+    assert rows.ours.iloc[0].startswith("+0.300") and "(1 / 1 seeds)" in rows.ours.iloc[1]  # base: seed 0 only
+    # the point below the base reverses the direction; another key's points are not read
+    lift = pd.concat([base, _point(0.95, "cpu + model.lift_scale=3"), _point(0.2, "cpu + loss.alpha=3")])
+    lift_rows = score({"avoiding_episodes": lift}, [claim("sensitivity_difference", method="slfm",
+                                                          key="model.lift_scale", higher="1", lower=["0.3", "3"])])
+    assert lift_rows.verdict.tolist() == ["direction reversed"] and "1.0 vs 3" in lift_rows.setting.iloc[0]
+    # a point whose seeds the base lacks is not compared
+    alone = pd.concat([_point(0.85, "cpu", seeds=(1,)), _point(0.3, "cpu + loss.alpha=0")])
+    assert verdicts({"avoiding_episodes": alone}, claim("sensitivity_difference", method="slfm", key="loss.alpha",
+                                                        higher="0.25", lower="0"))[0].startswith("not measured")
+
+
+def test_sensitivity_viable_is_not_below_the_base():
+    base = _point(0.85, "cpu", seeds=(0, 1, 2))
+    tables = {"avoiding_episodes": pd.concat([base, _point(0.84, "cpu + loss.beta=0.03"),
+                                              _point(0.40, "cpu + loss.beta=3")], ignore_index=True)}
+    rows = score(tables, [claim("sensitivity_viable", method="slfm", key="loss.beta", values=["0.03", "3"])])
+    assert rows.verdict.tolist() == ["reproduced (not below the base)", "lower than the base"]
+    assert rows.setting.iloc[0] == "D3IL Panda, preset `cpu`, `loss.beta` 0.03 vs 0.3 (base)"

@@ -10,6 +10,8 @@ Verdicts:
 - a direction claim (the paper says A exceeds B): *reproduced* when the interval of our difference
   lies above 0, *direction reversed* when it lies below, *inconclusive* when it covers 0;
 - a qualitative claim (where the MI peaks): *reproduced* or *not reproduced*;
+- a viability claim (the paper: a setting "remains viable"): *reproduced* when the interval of its success
+  minus the base preset's reaches 0 or above, else *lower than the base*;
 - *not measured*, with the reason, where no table or no method of the harness measures it.
 A claim with `extends = "ID"` is not the paper's: it applies paper claim ID's contrast to a method the
 paper did not run (Diffusion Policy in place of FM); it is scored by the same rules, in its own table
@@ -491,6 +493,91 @@ def _crossing_per_seed(tables, method: str, metric: str) -> np.ndarray | None:
     return np.array([crossing_metrics(g)[metric] for _, g in samples[samples.method == method].groupby("seed")])
 
 
+def _same_value(a: str, b: str) -> bool:
+    try:
+        return float(a) == float(b)
+    except ValueError:
+        return a == b
+
+
+def _sensitivity_points(tables, claim: Claim) -> dict[str, dict[str, pd.DataFrame]]:
+    """{base preset: {value of the claim's key: the method's D3IL episodes there}}: the base preset's own rows
+    at its value, and the one-change presets `slfm sweep --vary` makes ("cpu + loss.alpha=0") at theirs."""
+    from .sensitivity import base_value, single_change
+
+    episodes = tables.get("avoiding_episodes")
+    if episodes is None:
+        return {}
+    key = claim.params["key"]
+    rows = _released_geometry(episodes)
+    rows = rows[(rows.backend == "d3il") & (rows.method == claim.params["method"])]
+    out: dict[str, dict[str, pd.DataFrame]] = {}
+    for preset, g in rows.groupby("preset", sort=True):
+        change = single_change(preset)
+        if change is not None and change[1] == key:
+            out.setdefault(change[0], {})[change[2]] = g
+        elif change is None and " + " not in preset:
+            out.setdefault(preset, {})[base_value(preset, key)] = g
+    return out
+
+
+def _values(claim: Claim, name: str) -> list[str]:
+    given = claim.params[name]
+    return [str(v) for v in (given if isinstance(given, list) else [given])]
+
+
+def _find(points: dict[str, pd.DataFrame], value: str) -> tuple[str, pd.DataFrame] | None:
+    return next(((v, g) for v, g in points.items() if _same_value(v, value)), None)
+
+
+def _paired(a: pd.DataFrame, b: pd.DataFrame) -> tuple[pd.DataFrame, pd.DataFrame] | None:
+    """Both sides on the seeds they share (a point run on seed 0 only is compared with the base's seed 0, so the
+    contrast is the setting's, not the seeds'); None when they share none."""
+    common = sorted(set(a.seed) & set(b.seed))
+    return (a[a.seed.isin(common)], b[b.seed.isin(common)]) if common else None
+
+
+def _sensitivity_difference(tables, claim: Claim) -> list[Measured]:
+    """The paper's direction between two values of one key (success at `higher` above success at `lower`),
+    every other setting at its base preset; one row per pair of values measured."""
+    key, out = claim.params["key"], []
+    for base, points in _sensitivity_points(tables, claim).items():
+        for high in _values(claim, "higher"):
+            for low in _values(claim, "lower"):
+                a, b = _find(points, high), _find(points, low)
+                sides = None if a is None or b is None else _paired(a[1], b[1])
+                if sides is None:
+                    continue
+                label = f"D3IL Panda, preset `{base}`, `{key}` {a[0]} vs {b[0]}"
+                diff, interval = _difference(*sides, "success", "episode", f"scorecard/{claim.id}/{label}")
+                out.append(_direction(claim, label, diff, interval, _sides(*sides)))
+    return out
+
+
+def viable_verdict(interval: tuple[float, float]) -> str:
+    """A setting 'remains viable' when its success is not below the base preset's: the interval of the
+    difference reaches 0 or above."""
+    return "reproduced (not below the base)" if interval[1] >= 0 else "lower than the base"
+
+
+def _sensitivity_viable(tables, claim: Claim) -> list[Measured]:
+    from .sensitivity import base_value
+
+    key, out = claim.params["key"], []
+    for base, points in _sensitivity_points(tables, claim).items():
+        reference = _find(points, base_value(base, key))
+        for value in _values(claim, "values"):
+            point = _find(points, value)
+            sides = None if point is None or reference is None else _paired(point[1], reference[1])
+            if sides is None:
+                continue
+            label = f"D3IL Panda, preset `{base}`, `{key}` {point[0]} vs {reference[0]} (base)"
+            diff, interval = _difference(*sides, "success", "episode", f"scorecard/{claim.id}/{label}")
+            text = f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] ({_sides(*sides)})"
+            out.append(Measured(label, diff, text, viable_verdict(interval)))
+    return out
+
+
 def _not_run(tables, claim: Claim) -> list[Measured]:
     return []
 
@@ -501,10 +588,12 @@ MEASURES = {
     "intervention": _intervention, "intervention_difference": _intervention_difference,
     "mi_peak_before_level": _mi_before_level, "mi_peak_later": _mi_later, "mi_peak_weaker": _mi_weaker,
     "control_breadth": _control_breadth, "control_free": _control_free,
-    "crossing": _crossing, "crossing_difference": _crossing_difference, "not_run": _not_run,
+    "crossing": _crossing, "crossing_difference": _crossing_difference,
+    "sensitivity_difference": _sensitivity_difference, "sensitivity_viable": _sensitivity_viable,
+    "not_run": _not_run,
 }
 DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
-                      "crossing_difference"}
+                      "crossing_difference", "sensitivity_difference"}
 OTHER_PRESET_MEASURES = {"avoiding_success_difference", "intervention_difference"}
 NEEDS_PAPER = {"avoiding_success", "avoiding_entropy", "pusht_coverage", "intervention", "control_breadth",
                "control_free", "crossing"}
