@@ -3,8 +3,9 @@
 1. Elites: the open-loop schedule `slfm control` chooses per target (exhaustive or CEM search on
    the fit episodes' streams).
 2. Warm start: the PPO policy's actor is fitted by cross-entropy to the elites' handles at every
-   decision of every (target, fit episode) (behaviour cloning), as the paper initialises its PPO
-   selector from the CEM elites.
+   decision of every (target, fit episode) (behaviour cloning) until it reproduces them all, as the
+   paper initialises its PPO selector from the CEM elites; the warm-started actor is scored on the
+   test episodes before PPO (`warm_start_test_success`).
 3. PPO on `SelectorVecEnv`: N selector episodes advancing together on one batch environment; a
    finished row restarts at once with the next stream episode id of the training range, its
    target drawn from the named target stream.
@@ -46,7 +47,9 @@ class PPOConfig:
     n_epochs: int = 4
     learning_rate: float = 3e-4
     ent_coef: float = 0.01
-    bc_epochs: int = 200
+    # at most; the warm start stops once the actor reproduces every elite decision (accuracy 1): 200 fixed
+    # epochs left 30% of the decisions of 24 x 1-call schedules wrong, and one wrong handle loses the route
+    bc_epochs: int = 3000
     train_episodes: tuple[int, int] = (100_000, 1_000_000)  # stream ids PPO trains on (apart from fit/test)
 
     def to_dict(self) -> dict:
@@ -144,8 +147,9 @@ def play(batch: SelectorBatch, choose, episodes: np.ndarray, targets: np.ndarray
     return reward, routes, np.concatenate(pairs_obs), np.concatenate(pairs_act)
 
 
-def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, seed: int) -> float:
-    """Fit the actor to the elites' handles (cross-entropy); returns the final training accuracy."""
+def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, seed: int) -> tuple[float, int]:
+    """Fit the actor to the elites' handles (cross-entropy) until it reproduces all of them or `epochs` pass;
+    returns the final training accuracy and the epochs run."""
     import torch
 
     policy = model.policy
@@ -153,14 +157,20 @@ def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, s
     x = torch.as_tensor(obs, dtype=torch.float32)
     y = torch.as_tensor(actions, dtype=torch.long)
     generator = torch.Generator().manual_seed(seed)
-    for _ in range(epochs):
+
+    def accuracy() -> float:
+        with torch.no_grad():
+            return float((policy.get_distribution(x).distribution.probs.argmax(-1) == y).float().mean())
+
+    for epoch in range(1, epochs + 1):
         for idx in torch.randperm(len(x), generator=generator).split(256):
             loss = -policy.get_distribution(x[idx]).log_prob(y[idx]).mean()
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
-    with torch.no_grad():
-        return float((policy.get_distribution(x).distribution.probs.argmax(-1) == y).float().mean())
+        if epoch % 25 == 0 and accuracy() == 1.0:
+            break
+    return accuracy(), epoch
 
 
 def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, warm_start: str = "exhaustive"):
@@ -187,10 +197,7 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
     model = sb3.PPO("MlpPolicy", env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
                     learning_rate=ppo.learning_rate, ent_coef=ppo.ent_coef, gamma=1.0, gae_lambda=1.0,
                     seed=cfg.seed, device="cpu", verbose=0)
-    bc_accuracy = _behaviour_clone(model, bc_obs, bc_act, ppo.bc_epochs, cfg.seed)
-    t_bc = time.perf_counter() - t0 - t_search
-    model.learn(total_timesteps=ppo.timesteps)
-    t_ppo = time.perf_counter() - t0 - t_search - t_bc
+    bc_accuracy, bc_epochs = _behaviour_clone(model, bc_obs, bc_act, ppo.bc_epochs, cfg.seed)
 
     def greedy(obs, slot):
         with torch.no_grad():
@@ -202,16 +209,24 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
         return [(reward[i * len(episodes):(i + 1) * len(episodes)], routes[i * len(episodes):(i + 1) * len(episodes)])
                 for i in range(len(cfg.targets))]
 
+    test = np.arange(*cfg.test_episodes)
+    warm = score(test)  # the warm-started actor before PPO: what PPO's fine-tuning adds or loses
+    t_bc = time.perf_counter() - t0 - t_search
+    model.learn(total_timesteps=ppo.timesteps)
+    t_ppo = time.perf_counter() - t0 - t_search - t_bc
+
     # in-sample: the selector's own success on the fit streams (the elites' is kept beside it)
-    tested, fitted = score(np.arange(*cfg.test_episodes)), score(fit)
+    tested, fitted = score(test), score(fit)
     rows = []
-    for target, (reward, routes), (fit_reward, _) in zip(cfg.targets, tested, fitted, strict=True):
+    for target, (reward, routes), (fit_reward, _), (warm_reward, _) in zip(cfg.targets, tested, fitted, warm,
+                                                                            strict=True):
         base = open_loop[open_loop.target == target].iloc[0].to_dict()
         rows.append({**base, "search": f"ppo (warm start: {warm_start})", "open_loop_schedule": base["schedule"],
                      "open_loop_test_success": base["test_success"], "open_loop_fit_success": base["fit_success"],
+                     "warm_start_test_success": float(warm_reward.mean()),
                      "schedule": "closed loop", "test_success": float(reward.mean()),
                      "fit_success": float(fit_reward.mean()), "test_routes": pd.Series(routes).value_counts().to_json(),
                      **NO_PATH})  # the open-loop schedule's path is not the selector's
-    timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy,
+    timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy, "bc_epochs": bc_epochs,
               "total_s": time.perf_counter() - t0}
     return pd.DataFrame(rows), model, timing

@@ -126,6 +126,7 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
         table, meta = read_table(tmp_path / out / "avoiding_control-slfm-s0-ppo-every3-fit0-1.parquet")
         tables.append(table)
         assert meta["ppo"]["timesteps"] == 64 and meta["timing"]["bc_accuracy"] >= 0
+        assert 1 <= meta["timing"]["bc_epochs"] <= meta["ppo"]["bc_epochs"]
     assert tables[0].equals(tables[1])
     t = tables[0]
     assert t.target.tolist() == ["000", "012"] and (t.schedule == "closed loop").all()
@@ -140,6 +141,10 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
     z, meta = read_table(tmp_path / "z" / "avoiding_control-slfm-s0-ppo-slots50-noise-zero-fit0-1.parquet")
     assert meta["control"]["source_noise"] == "zero" and (z.source_noise == "zero").all()
     assert set(z.test_success) <= {0.0, 1.0} and set(z.open_loop_test_success) <= {0.0, 1.0}
+    # the warm start reproduces every elite decision on this deterministic problem, so before PPO the cloned
+    # actor scores exactly what the elites score
+    assert meta["timing"]["bc_accuracy"] == 1.0
+    assert (z.warm_start_test_success == z.open_loop_test_success).all()
     # in-sample is the selector's own score on the fit streams; a table made before that column holds the
     # elites' there, and the report reads it as not measured
     import pyarrow.parquet as pq
