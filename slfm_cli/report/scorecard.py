@@ -246,9 +246,12 @@ def _sides(a: pd.DataFrame, b: pd.DataFrame) -> str:
     return text
 
 
+def _difference_text(diff: float, interval: tuple, seeds: str) -> str:
+    return f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] ({seeds})"
+
+
 def _direction(claim: Claim, label: str, diff: float, interval: tuple, seeds: str) -> Measured:
-    text = f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] ({seeds})"
-    return Measured(label, diff, text, direction_verdict(interval))
+    return Measured(label, diff, _difference_text(diff, interval, seeds), direction_verdict(interval))
 
 
 def _success_difference(tables, claim: Claim) -> list[Measured]:
@@ -501,24 +504,18 @@ def _same_value(a: str, b: str) -> bool:
 
 
 def _sensitivity_points(tables, claim: Claim) -> dict[str, dict[str, pd.DataFrame]]:
-    """{base preset: {value of the claim's key: the method's D3IL episodes there}}: the base preset's own rows
-    at its value, and the one-change presets `slfm sweep --vary` makes ("cpu + loss.alpha=0") at theirs."""
-    from .sensitivity import base_value, single_change
+    """{base preset: {value of the claim's key: the method's D3IL episodes there}}: the one-change presets
+    `slfm sweep --vary` makes ("cpu + loss.alpha=0") at their values, and the base preset's own rows at its."""
+    from .sensitivity import one_change_points
 
     episodes = tables.get("avoiding_episodes")
     if episodes is None:
         return {}
-    key = claim.params["key"]
     rows = _released_geometry(episodes)
     rows = rows[(rows.backend == "d3il") & (rows.method == claim.params["method"])]
-    out: dict[str, dict[str, pd.DataFrame]] = {}
-    for preset, g in rows.groupby("preset", sort=True):
-        change = single_change(preset)
-        if change is not None and change[1] == key:
-            out.setdefault(change[0], {})[change[2]] = g
-        elif change is None and " + " not in preset:
-            out.setdefault(preset, {})[base_value(preset, key)] = g
-    return out
+    return {base: {value: rows[rows.preset == preset] for value, preset in values}
+            for (base, key), values in one_change_points(rows.preset.unique()).items()
+            if key == claim.params["key"]}
 
 
 def _values(claim: Claim, name: str) -> list[str]:
@@ -573,8 +570,8 @@ def _sensitivity_viable(tables, claim: Claim) -> list[Measured]:
                 continue
             label = f"D3IL Panda, preset `{base}`, `{key}` {point[0]} vs {reference[0]} (base)"
             diff, interval = _difference(*sides, "success", "episode", f"scorecard/{claim.id}/{label}")
-            text = f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] ({_sides(*sides)})"
-            out.append(Measured(label, diff, text, viable_verdict(interval)))
+            out.append(Measured(label, diff, _difference_text(diff, interval, _sides(*sides)),
+                                viable_verdict(interval)))
     return out
 
 

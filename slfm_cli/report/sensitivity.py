@@ -48,6 +48,23 @@ def _order(value: str) -> tuple:
         return (1, 0.0, value)
 
 
+def one_change_points(presets) -> dict[tuple[str, str], list[tuple[str, str]]]:
+    """{(base, key): [(value, preset label), ...]} of the one-change presets among `presets` ("cpu +
+    loss.alpha=0"), with the base preset's own (value, label) added where the base is among them; keys sorted,
+    values in numeric order."""
+    presets = set(presets)
+    out: dict[tuple[str, str], list[tuple[str, str]]] = {}
+    for preset in presets:
+        change = single_change(preset)
+        if change is not None:
+            out.setdefault(change[:2], []).append((change[2], preset))
+    for (base, key), values in out.items():
+        if base in presets:
+            values.append((base_value(base, key), base))
+        values.sort(key=lambda v: _order(v[0]))
+    return dict(sorted(out.items()))
+
+
 def _seed_mean(values: np.ndarray) -> tuple[float, float, float]:
     """Mean over seeds with a 95% t-interval (the mean itself twice with one seed)."""
     from scipy.stats import t
@@ -91,14 +108,11 @@ def sensitivity_points(episodes: pd.DataFrame, pairs: pd.DataFrame | None) -> pd
     else:
         stats["cost"] = np.nan
     prepared = prepare(pairs) if pairs is not None else None
-    varied = {}
-    for preset in stats.preset.unique():
-        change = single_change(preset)
-        if change is not None and (stats.preset == change[0]).any():
-            varied.setdefault(change[:2], []).append((change[2], preset))
     rows = []
-    for (base, key), values in sorted(varied.items()):
-        for value, preset in sorted([*values, (base_value(base, key), base)], key=lambda v: _order(v[0])):
+    for (base, key), values in one_change_points(stats.preset.unique()).items():
+        if not (stats.preset == base).any():  # a key's points are shown beside their base only
+            continue
+        for value, preset in values:
             for backend, g in stats[stats.preset == preset].groupby("backend"):
                 row = {"backend": backend, "base": base, "key": key, "value": value, "preset": preset,
                        "seeds": g.seed.nunique()}
