@@ -181,7 +181,7 @@ def test_control_breadth_counts_targets_reached_on_held_out_streams_and_in_sampl
     held_out, in_sample = all24.itertuples()
     assert held_out.verdict == "lower" and held_out.ours.startswith("0.500") and "held-out" in held_out.setting
     assert in_sample.ours.startswith("1.000") and "in-sample" in in_sample.setting
-    assert "1 fit streams" in in_sample.setting
+    assert "1 fit stream (" in in_sample.setting
     # another fit set or source-noise form is its own row, never pooled with this one
     zero = rows.assign(source_noise="zero", fit_episodes=16, test_success=1.0)
     both = score({"avoiding_control": pd.concat([rows, zero])}, [claim("control_breadth", 0.917, method="slfm",

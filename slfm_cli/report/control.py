@@ -15,6 +15,10 @@ PAPER_BREADTH = {10: 1.0, 15: 0.933, 24: 0.917}
 REACHED = 0.5  # a target counts as reached when its held-out success rate is at least this
 
 
+def fit_streams_text(n_fit: int) -> str:
+    return f"{n_fit} fit stream" + ("" if n_fit == 1 else "s")
+
+
 def control_section(rows: pd.DataFrame, out: Path) -> str:
     lines = ["## Route control through the handle (D3IL Avoiding)", "",
              "A selector chooses the handle every `every` policy calls for `slots` slots from the start; the "
@@ -63,7 +67,7 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
         first = shown.iloc[0]
         lines += [f"`control_routes.png`: for {method_label(first.method)} seed {first.seed} "
                   f"(preset `{first.preset}`, {first.search} search, source noise {first.source_noise}, "
-                  f"{int(first.fit_episodes)} fit streams), one "
+                  f"{fit_streams_text(int(first.fit_episodes))}), one "
                   "held-out rollout per target that reached it "
                   f"({int(shown.path.notna().sum())} of {len(shown)} targets), the TCP path coloured by the "
                   "handle active on each step; circles mark the selector's decisions, grey panels the targets "
