@@ -194,9 +194,14 @@ def test_control_breadth_counts_targets_reached_on_held_out_streams_and_in_sampl
 
 
 def test_not_measured_rows_say_why():
-    rows = score({}, [claim("not_run", reason="not a task here"), claim("avoiding_success", 0.8, method="slfm")])
+    rows = score({}, [claim("not_run", reason="not a task here"), claim("avoiding_success", 0.8, method="slfm"),
+                      claim("sensitivity_viable", method="slfm", key="loss.beta", values=["3"]),
+                      claim("sensitivity_viable", method="slfm", key="loss.beta", values=["3"], reason="own")])
     assert rows.verdict.tolist() == ["not measured: not a task here",
-                                     "not measured: no table of this run measures it"]
+                                     "not measured: no table of this run measures it",
+                                     "not measured: these tables hold no `slfm sweep --vary` point of this key "
+                                     "beside its base",
+                                     "not measured: own"]  # a claim's own reason wins over its measure's
 
 
 def test_the_section_lists_measured_claims_and_the_file_every_claim(tmp_path):

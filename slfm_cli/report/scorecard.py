@@ -593,6 +593,9 @@ MEASURES = {
 DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
                       "crossing_difference", "sensitivity_difference"}
 OTHER_PRESET_MEASURES = {"avoiding_success_difference", "intervention_difference"}
+# Why a measure found nothing, where every claim it scores fails for the same reason (a claim's own wins).
+UNMEASURED_REASONS = dict.fromkeys(("sensitivity_difference", "sensitivity_viable"),
+                                   "these tables hold no `slfm sweep --vary` point of this key beside its base")
 NEEDS_PAPER = {"avoiding_success", "avoiding_entropy", "pusht_coverage", "intervention", "control_breadth",
                "control_free", "crossing"}
 
@@ -603,7 +606,8 @@ def score(tables: dict[str, pd.DataFrame], claims: list[Claim]) -> pd.DataFrame:
     for claim in claims:
         measured = MEASURES[claim.measure](tables, claim)
         if not measured:
-            reason = claim.params.get("reason") or "no table of this run measures it"
+            reason = (claim.params.get("reason") or UNMEASURED_REASONS.get(claim.measure)
+                      or "no table of this run measures it")
             measured = [Measured("—", None, "—", f"not measured: {reason}")]
         for m in measured:
             rows.append({"claim": claim.id, "statement": claim.statement, "where": claim.where,
