@@ -132,17 +132,19 @@ def pairs(method: str, kind: str, changed: float, threshold: float, rule: str = 
 
 
 def test_intervention_cells_and_their_guarded_contrast():
-    mine = pairs("slfm", "change_handle", 0.9, 0.5)
+    mine = pairs("slfm", "change_handle", 0.9, 0.5, step=4)
     fm = pairs("fm", "noise_resample", 0.5, 0.5)
     tables = {"avoiding_interventions": pd.concat([mine, fm])}
     cell = score(tables, [claim("intervention", 0.9, method="slfm", intervention="change_handle",
                                 metric="route_changed")])
-    assert cell.verdict.tolist() == ["reproduced"] and "rule `band` (median decision step 0)" in cell.setting.iloc[0]
+    # the cell names where its own method decided, not a median pooled with FM's start-state decisions
+    assert cell.verdict.tolist() == ["reproduced"] and "rule `band` (median decision step 4)" in cell.setting.iloc[0]
     contrast = claim("intervention_difference", 0.144, method="slfm", intervention="change_handle", other="fm",
                      other_intervention="noise_resample", metric="route_changed")
     assert verdicts(tables, contrast)[0].startswith("not comparable: rule definitions differ")
     same_rule = {"avoiding_interventions": pd.concat([pairs("slfm", "change_handle", 0.9, 0.0), fm])}
     assert verdicts(same_rule, contrast) == ["reproduced"]
+    assert score(same_rule, [contrast]).setting.iloc[0].endswith("rule `band` (median decision steps 0 / 0)")
 
 
 def test_mi_claims_read_peaks_and_the_level_step():
@@ -266,7 +268,7 @@ def test_other_preset_reads_the_other_side_at_its_own_training_length():
     rows = score({"avoiding_interventions": pd.concat([handle, noise])}, [contrast])
     assert rows.verdict.tolist() == ["reproduced"] and rows.ours.iloc[0].startswith("+0.400")
     assert rows.setting.iloc[0] == (f"D3IL Panda, preset `cpu`; `dp` at preset `{longer}`, rule `depth>=-0.15` "
-                                    "(median decision step 12)")
+                                    "(median decision steps 12 / 14)")
 
 
 def _point(rate: float, preset: str, seeds=(0,)) -> pd.DataFrame:

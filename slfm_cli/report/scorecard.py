@@ -304,10 +304,11 @@ def _protocol_rules(tables) -> list[tuple[str, pd.DataFrame]]:
     return [(rule, df[(df.decision_rule == rule) & (df.window == 5)]) for rule in PROTOCOL_RULES]
 
 
-def _rule_label(label: str, rule: str, rows: pd.DataFrame) -> str:
-    """The setting, the rule and where it decided (median decision step)."""
-    step = rows.drop_duplicates("cluster").decision_step.median()
-    return f"{label}, rule `{rule}` (median decision step {step:g})"
+def _rule_label(label: str, rule: str, *sides: pd.DataFrame) -> str:
+    """The setting, the rule and where each side decided (median decision step over its matched states): one
+    median per method, as a median pooled over the setting's methods describes none of them."""
+    steps = " / ".join(f"{side.drop_duplicates('cluster').decision_step.median():g}" for side in sides)
+    return f"{label}, rule `{rule}` (median decision step{'s' if len(sides) > 1 else ''} {steps})"
 
 
 def _intervention(tables, claim: Claim) -> list[Measured]:
@@ -317,7 +318,8 @@ def _intervention(tables, claim: Claim) -> list[Measured]:
         for label, rows in _avoiding_settings(at_rule, [p["method"]]):
             g = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
             if not g.empty:
-                out.append(_rate(claim, _rule_label(label, rule, rows), g, p["metric"], "state_id"))
+                out.append(_rate(claim, _rule_label(label, rule, rows[rows.method == p["method"]]), g, p["metric"],
+                                  "state_id"))
     return out
 
 
@@ -327,11 +329,11 @@ def _intervention_difference(tables, claim: Claim) -> list[Measured]:
     p = claim.params
     out = []
     for rule, at_rule in _protocol_rules(tables):
-        for setting, rows, a, b in _two_sides(at_rule, claim):
+        for setting, _rows, a, b in _two_sides(at_rule, claim):
             a, b = a[a.intervention == p["intervention"]], b[b.intervention == p["other_intervention"]]
             if a.empty or b.empty:
                 continue
-            label = _rule_label(setting, rule, rows)
+            label = _rule_label(setting, rule, a, b)
             why = comparability(a, b)
             if why is not None:
                 out.append(Measured(label, None, "—", f"not comparable: {why}"))
