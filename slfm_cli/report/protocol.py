@@ -87,10 +87,14 @@ def _definition(g: pd.DataFrame) -> str:
     return "; ".join(parts)
 
 
+def median_decision_step(g: pd.DataFrame) -> float:
+    """The median decision step over the matched states of a set of pairs (each state counted once)."""
+    return g.drop_duplicates("cluster").decision_step.median()
+
+
 def decision_states(g: pd.DataFrame) -> str:
     """'median step 20, open 0.06/1.00/1.00': the summary of the states a set of pairs decided at."""
-    step = g.drop_duplicates("cluster").decision_step.median()
-    return f"step {step:g}, open {_open_digits(g)}"
+    return f"step {median_decision_step(g):g}, open {_open_digits(g)}"
 
 
 def comparability(a: pd.DataFrame, b: pd.DataFrame) -> str | None:
@@ -98,8 +102,7 @@ def comparability(a: pd.DataFrame, b: pd.DataFrame) -> str | None:
     definitions, or decision-state summaries further apart than the stated tolerances."""
     if _definition(a) != _definition(b):
         return f"rule definitions differ ({_definition(a)} vs {_definition(b)})"
-    step_a = a.drop_duplicates("cluster").decision_step.median()
-    step_b = b.drop_duplicates("cluster").decision_step.median()
+    step_a, step_b = median_decision_step(a), median_decision_step(b)
     if abs(step_a - step_b) > DECISION_STEP_TOLERANCE:
         return f"median decision steps {step_a:g} vs {step_b:g} differ by more than {DECISION_STEP_TOLERANCE}"
     open_a, open_b = _open_shares(a), _open_shares(b)
@@ -276,7 +279,7 @@ def _row(method: str, kind: str, g: pd.DataFrame, where: str) -> str:
     per_seed = ", ".join(f"{v:.3f}" for v in g.groupby("seed").route_changed.mean())
     n_states = g.decision_state.nunique() if "decision_state" in g.columns and g.decision_state.notna().all() \
         else g.cluster.nunique()
-    decision = g.drop_duplicates("cluster").decision_step.median()
+    decision = median_decision_step(g)
     gap = "—"
     if "first_chunk_gap" in g.columns and g.first_chunk_gap.notna().any():
         have = g[g.first_chunk_gap.notna()]

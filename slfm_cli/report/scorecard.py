@@ -171,8 +171,8 @@ def _avoiding_settings(df: pd.DataFrame, methods: list[str]) -> list[tuple[str, 
     return out
 
 
-def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, pd.DataFrame, pd.DataFrame]]:
-    """(label, the setting's rows, the claim's method's rows, the other method's rows) per setting. Both sides
+def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, pd.DataFrame]]:
+    """(label, the claim's method's rows, the other method's rows) per setting. Both sides
     share the setting, unless the claim names `other_preset`: then the claim's method is read at that preset's
     base (`cpu` for `cpu + train.epochs=5000`) and the other at the preset itself on the same backend, so each
     method is scored at its own training length of one recipe (Diffusion Policy needs about five times FM's
@@ -180,7 +180,7 @@ def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, 
     method, other = claim.params["method"], claim.params["other"]
     other_preset = claim.params.get("other_preset")
     if other_preset is None:
-        return [(label, rows, rows[rows.method == method], rows[rows.method == other])
+        return [(label, rows[rows.method == method], rows[rows.method == other])
                 for label, rows in _avoiding_settings(df, [method, other])]
     base = _released_geometry(df)
     out = []
@@ -189,7 +189,7 @@ def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, 
             continue
         b = base[(base.backend == rows.backend.iloc[0]) & (base.preset == other_preset) & (base.method == other)]
         if not b.empty:
-            out.append((f"{label}; `{other}` at preset `{other_preset}`", rows, rows[rows.method == method], b))
+            out.append((f"{label}; `{other}` at preset `{other_preset}`", rows[rows.method == method], b))
     return out
 
 
@@ -260,7 +260,7 @@ def _success_difference(tables, claim: Claim) -> list[Measured]:
     if episodes is None:
         return []
     out = []
-    for label, _, a, b in _two_sides(episodes, claim):
+    for label, a, b in _two_sides(episodes, claim):
         diff, interval = _difference(a, b, "success", "episode", f"scorecard/{claim.id}/{label}")
         out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
@@ -307,7 +307,9 @@ def _protocol_rules(tables) -> list[tuple[str, pd.DataFrame]]:
 def _rule_label(label: str, rule: str, *sides: pd.DataFrame) -> str:
     """The setting, the rule and where each side decided (median decision step over its matched states): one
     median per method, as a median pooled over the setting's methods describes none of them."""
-    steps = " / ".join(f"{side.drop_duplicates('cluster').decision_step.median():g}" for side in sides)
+    from .protocol import median_decision_step
+
+    steps = " / ".join(f"{median_decision_step(side):g}" for side in sides)
     return f"{label}, rule `{rule}` (median decision step{'s' if len(sides) > 1 else ''} {steps})"
 
 
@@ -316,10 +318,10 @@ def _intervention(tables, claim: Claim) -> list[Measured]:
     out = []
     for rule, at_rule in _protocol_rules(tables):
         for label, rows in _avoiding_settings(at_rule, [p["method"]]):
-            g = rows[(rows.method == p["method"]) & (rows.intervention == p["intervention"])]
+            mine = rows[rows.method == p["method"]]
+            g = mine[mine.intervention == p["intervention"]]
             if not g.empty:
-                out.append(_rate(claim, _rule_label(label, rule, rows[rows.method == p["method"]]), g, p["metric"],
-                                  "state_id"))
+                out.append(_rate(claim, _rule_label(label, rule, mine), g, p["metric"], "state_id"))
     return out
 
 
@@ -329,7 +331,7 @@ def _intervention_difference(tables, claim: Claim) -> list[Measured]:
     p = claim.params
     out = []
     for rule, at_rule in _protocol_rules(tables):
-        for setting, _rows, a, b in _two_sides(at_rule, claim):
+        for setting, a, b in _two_sides(at_rule, claim):
             a, b = a[a.intervention == p["intervention"]], b[b.intervention == p["other_intervention"]]
             if a.empty or b.empty:
                 continue
