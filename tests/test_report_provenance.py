@@ -66,3 +66,19 @@ def test_tables_made_before_a_config_key_existed_share_a_row_with_newer_ones(tmp
                     {**config, "seed": seed}, {"eval_seed": seed, "backend": "pointmass", "l3_radius": 0.025})
     rows = collect([tmp_path])["avoiding_episodes"]
     assert sorted(rows.seed.unique()) == [0, 1] and rows.preset.nunique() == 1
+
+
+def test_each_route_control_form_is_its_own_row():
+    """The held-out and the fixed-start form of one schedule are two rows of the control table: a seed whose
+    two forms ran on two machines is named once in each, never twice in one."""
+    from slfm_cli.report.provenance import mixed_rows
+
+    form = {"method": "slfm", "backend": "d3il", "l3_radius": 0.025, "preset": "paper", "search": "exhaustive",
+            "slots": 4, "every": 5, "source_noise": "stream", "made_with": "torch 2.13.0+cpu"}
+    rows = pd.DataFrame([{**form, "seed": 0, "fit_episodes": 16, "machine": "AVX2"},
+                         {**form, "seed": 1, "fit_episodes": 16, "machine": "AVX2"},
+                         {**form, "seed": 0, "fit_episodes": 1, "machine": "AVX2"},
+                         {**form, "seed": 1, "fit_episodes": 1, "machine": "AVX512"}])
+    found = mixed_rows({"avoiding_control": rows})
+    assert len(found) == 1 and found[0]["row"]["fit_episodes"] == 1
+    assert found[0]["made"] == {("torch 2.13.0+cpu", "AVX2"): [0], ("torch 2.13.0+cpu", "AVX512"): [1]}
