@@ -13,6 +13,8 @@ from .common import BACKEND_LABELS, GROUP, save_figure
 # The paper's selector results on D3IL Avoiding: joint route-and-task success over this many target routes.
 PAPER_BREADTH = {10: 1.0, 15: 0.933, 24: 0.917}
 REACHED = 0.5  # a target counts as reached when its held-out success rate is at least this
+# One route-control form: the search, the schedule's shape, the source noise and the fit streams.
+FORM = ["search", "slots", "every", "source_noise", "fit_episodes"]
 
 
 def fit_streams_text(n_fit: int) -> str:
@@ -37,8 +39,7 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
                   "| Method | Search | Slots x calls | Source noise | Fit streams | Seeds | Targets "
                   "| Reached (held-out) | Reached (in-sample) | Test success | Fit success | Free "
                   "| Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |", "|" + "---|" * 13]
-        for (method, search, slots, every, noise, n_fit), g in block.groupby(
-                ["method", "search", "slots", "every", "source_noise", "fit_episodes"]):
+        for (method, search, slots, every, noise, n_fit), g in block.groupby(["method", *FORM]):
             per_seed = []
             for _, s in g.groupby("seed"):
                 order = s.sort_values("free_success", ascending=False, kind="stable")
@@ -83,7 +84,7 @@ def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
     with_paths = rows[rows.path.notna()]
     if with_paths.empty:
         return None
-    run_keys = [*GROUP, "method", "seed", "search", "slots", "every", "source_noise", "fit_episodes"]
+    run_keys = [*GROUP, "method", "seed", *FORM]
     keys = with_paths.groupby(run_keys, sort=False).size().reset_index(name="n")
     keys["not_slfm"] = keys.method != "slfm"
     best = keys.sort_values(["not_slfm", "seed", "n"], ascending=[True, True, False], kind="stable").iloc[0]

@@ -7,12 +7,11 @@ import pandas as pd
 
 from ..core.methods import label as method_label
 from .common import GROUP
+from .control import FORM
 
 # The key of a report row per kind of table (beside GROUP and the method): the rows it pools over seeds.
-# A control row is one form (search, schedule shape, source noise, fit streams), as the control table's.
 ROW_KEYS = {
-    "avoiding_episodes": [], "avoiding_interventions": ["window"],
-    "avoiding_control": ["search", "slots", "every", "source_noise", "fit_episodes"],
+    "avoiding_episodes": [], "avoiding_interventions": ["window"], "avoiding_control": FORM,
     "avoiding_sources": [], "pusht_episodes": ["recipe"], "pusht_interventions": ["recipe"],
     "crossing_samples": [],
 }

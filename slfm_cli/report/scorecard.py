@@ -33,7 +33,7 @@ import pandas as pd
 
 from ..core.tables import TableError
 from .common import base_preset, two_level_bootstrap, write_text
-from .control import fit_streams_text
+from .control import FORM, fit_streams_text
 
 CLAIMS_FILE = Path(__file__).with_name("claims.toml")
 AVOIDING_SETTINGS = (("d3il", "paper"), ("d3il", "cpu"))  # the point mass stands in only where these are empty
@@ -421,8 +421,7 @@ def _control_runs(tables, claim: Claim) -> list[tuple[str, pd.DataFrame]]:
     rows = rows[(rows.method == claim.params["method"]) & (rows.search != "none")]
     out = []
     for label, setting in _avoiding_settings(rows, [claim.params["method"]]):
-        for (search, slots, every, noise, n_fit), g in setting.groupby(
-                ["search", "slots", "every", "source_noise", "fit_episodes"], sort=True):
+        for (search, slots, every, noise, n_fit), g in setting.groupby(FORM, sort=True):
             out.append((f"{label}, {search} {slots} x {every}, {fit_streams_text(int(n_fit))}"
                         + ("" if noise == "stream" else f", source noise {noise}"), g))
     return out
