@@ -488,11 +488,14 @@ def check_table_checkpoint(ck: Checkpoint, meta: dict, table: Path) -> None:
 def control_track(ck: Checkpoint, row, control_meta: dict, physics) -> Track:
     """The stored held-out rollout of one reached target's schedule (`path_episode`), re-simulated on
     its stream and checked against the stored path."""
+    from .control import row_plans
     from .rollout import OpenLoopSchedule
 
     every, seed = int(control_meta["every"]), int(control_meta["seed"])
-    schedule = np.array([int(c) for c in row.schedule], dtype=np.int64)
-    per_call = np.repeat(schedule[None], every, axis=1).T  # (calls, 1)
+    plans = row_plans(row)
+    per_call = np.repeat(plans.handles, every, axis=1).T  # (calls, 1)
+    noise = None if plans.noise is None else np.repeat(plans.noise, every, axis=1).transpose(1, 0, 2)
+    zero, interface = control_meta.get("source_noise") == "zero", control_meta.get("interface", "handle")
     env = AvoidingEnv(1, physics)
     runner = Rollouts(ck, seed, env)
     state = runner.initial(np.array([int(row.path_episode)]))
@@ -504,8 +507,8 @@ def control_track(ck: Checkpoint, row, control_meta: dict, physics) -> Track:
         observed.append(snap.observed[0].copy())
 
     calls = CallLog()
-    final = runner.run(state, schedule=OpenLoopSchedule(per_call, control_meta.get("source_noise") == "zero"),
-                       calls_log=calls, on_step=record)
+    schedule = OpenLoopSchedule(per_call, zero and interface == "handle", noise, zero and interface == "noise")
+    final = runner.run(state, schedule=schedule, calls_log=calls, on_step=record)
     from tasks.avoiding import route_string
 
     stored = np.asarray(row.path, dtype=np.float32).reshape(-1, 2)

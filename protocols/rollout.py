@@ -35,7 +35,10 @@ class Intervention:
     handle >= 0 forces z; noise_branch > 0 draws the source noise inside the window from
     a branch-specific stream (FM's noise-resampling intervention). Outside the window
     every row draws from the shared streams. With `zero_noise` the forced calls inside the window
-    take the handle's mean (source noise 0), as an OpenLoopSchedule's `zero_noise` does.
+    take the handle's mean (source noise 0), as an OpenLoopSchedule's `zero_noise` does. `noise`
+    sets the initial source noise of a row's calls inside the window (a noise selector's choice;
+    NaN rows draw theirs), and with `fixed_handle_draw` those calls draw their handle at the
+    uniform 0.5 instead of the stream's, as an OpenLoopSchedule's `fixed_handle_draw` does.
     """
 
     first_call: np.ndarray  # (n,) int
@@ -43,6 +46,8 @@ class Intervention:
     handle: np.ndarray  # (n,) int, -1 = free
     noise_branch: np.ndarray  # (n,) int, 0 = shared stream
     zero_noise: bool = False
+    noise: np.ndarray | None = None  # (n, initial_noise_dim) float, NaN rows: drawn from the stream
+    fixed_handle_draw: bool = False
 
 
 class HandleSchedule(Protocol):
@@ -52,7 +57,10 @@ class HandleSchedule(Protocol):
     call_index: (n,) each row's policy-call counter; live: (n,) bool, the rows that make a
     policy call now. Returns (n,) int handles (read at the live rows), -1 = sample freely.
     A schedule whose `zero_noise` is true takes the forced handle's mean at the calls it forces
-    (source noise 0), so those calls draw nothing from the streams.
+    (source noise 0), so those calls draw nothing from the streams. A schedule may also set the
+    initial source noise (`source_noise(call_index)`: (n, initial_noise_dim), NaN rows drawn from
+    the stream); with `fixed_handle_draw` the calls whose noise it sets draw their handle at the
+    uniform 0.5 (the median of pi(.|s)), so they too draw nothing from the streams.
     """
 
     def __call__(self, observations: np.ndarray, call_index: np.ndarray, live: np.ndarray) -> np.ndarray: ...
@@ -60,17 +68,29 @@ class HandleSchedule(Protocol):
 
 @dataclass(frozen=True)
 class OpenLoopSchedule:
-    """The simple case: handles[c, r] is the handle at policy call c of batch row r (-1 = free);
-    calls past the array's end sample freely."""
+    """The simple case: handles[c, r] is the handle at policy call c of batch row r (-1 = free) and
+    noise[c, r] the initial source noise of that call (NaN = drawn); calls past the arrays' end sample
+    freely."""
 
     handles: np.ndarray  # (calls, rows) int
     zero_noise: bool = False  # forced calls take the handle's mean (source noise 0)
+    noise: np.ndarray | None = None  # (calls, rows, initial_noise_dim) float
+    fixed_handle_draw: bool = False  # calls whose noise is set draw their handle at the uniform 0.5
 
     def __call__(self, observations, call_index, live):
         inside = call_index < self.handles.shape[0]
         out = np.full(len(call_index), -1, dtype=np.int64)
         rows = np.flatnonzero(inside)
         out[rows] = self.handles[call_index[rows], rows]
+        return out
+
+    def source_noise(self, call_index: np.ndarray) -> np.ndarray | None:
+        """(n, initial_noise_dim) the noise set at each row's call (NaN rows: drawn), or None."""
+        if self.noise is None:
+            return None
+        out = np.full((len(call_index), self.noise.shape[2]), np.nan)
+        rows = np.flatnonzero(call_index < self.noise.shape[0])
+        out[rows] = self.noise[call_index[rows], rows]
         return out
 
 
@@ -178,6 +198,9 @@ class Rollouts:
             forced_rows = np.where(inside, intervention.handle[rows], -1).astype(np.int64)
             if intervention.zero_noise:
                 eps[forced_rows >= 0] = 0.0
+            if intervention.noise is not None:
+                noise = np.where(inside[:, None], intervention.noise[rows], np.nan)
+                self._set_noise(eps, u, noise, intervention.fixed_handle_draw)
             forced = torch.from_numpy(forced_rows)
         if schedule is not None:
             live = np.zeros(len(state.calls), dtype=bool)
@@ -192,6 +215,10 @@ class Rollouts:
                 raise ValueError("this policy has no handles to schedule")
             if getattr(schedule, "zero_noise", False):
                 eps[chosen >= 0] = 0.0
+            set_noise = getattr(schedule, "source_noise", None)
+            noise = set_noise(state.calls.copy()) if set_noise is not None else None
+            if noise is not None:
+                self._set_noise(eps, u, noise[rows], getattr(schedule, "fixed_handle_draw", False))
             chosen = torch.from_numpy(chosen)
             forced = chosen if forced is None else torch.where(forced >= 0, forced, chosen)
         obs = ck.obs_norm.encode(state.history[rows].reshape(len(rows), -1))
@@ -212,6 +239,18 @@ class Rollouts:
             calls_log.position.append(state.history[rows, -1, self.env.POSITION].copy())
         state.calls[rows] += 1
         self.policy_s += time.perf_counter() - t0
+
+    def _set_noise(self, eps: np.ndarray, u: np.ndarray, noise: np.ndarray, fixed_handle_draw: bool) -> None:
+        """Put a selector's initial source noise (rows of `noise` that are not NaN) into the calls' draws; with
+        fixed_handle_draw those calls draw their handle at the uniform 0.5."""
+        d = self.ck.policy.initial_noise_dim
+        if noise.shape[1] != d:
+            raise ValueError(f"a noise schedule must set {d} numbers per call (the policy's initial_noise_dim), "
+                             f"got {noise.shape[1]}")
+        given = ~np.isnan(noise).any(axis=1)
+        eps[given, :d] = noise[given]
+        if fixed_handle_draw:
+            u[given] = 0.5
 
     def run(self, state: RolloutState, intervention: Intervention | None = None,
             calls_log: CallLog | None = None, steps_log: StepLog | None = None,

@@ -1,17 +1,20 @@
-"""A closed-loop handle selector trained with PPO (stable-baselines3, optional extra `slfm[rl]`).
+"""A closed-loop selector trained with PPO (stable-baselines3, optional extra `slfm[rl]`): of the handle
+(the paper's selector), or of the initial source noise (DSRL's latent-noise policy: a Box action, or
+a Discrete choice of codebook atoms).
 
 1. Elites: the open-loop schedule `slfm control` chooses per target (exhaustive or CEM search on
    the fit episodes' streams).
-2. Warm start: the PPO policy's actor is fitted by cross-entropy to the elites' handles at every
-   decision of every (target, fit episode) (behaviour cloning) until it reproduces them all, as the
-   paper initialises its PPO selector from the CEM elites; the warm-started actor is scored on the
-   test episodes before PPO (`warm_start_test_success`).
+2. Warm start: the PPO policy's actor is fitted to the elites' actions at every decision of every
+   (target, fit episode) (behaviour cloning: cross-entropy for handles and atoms, the Gaussian's
+   log-likelihood for noise vectors) until it reproduces them all (noise: every coordinate of its
+   mean within BC_TOLERANCE), as the paper initialises its PPO selector from the CEM elites; the
+   warm-started actor is scored on the test episodes before PPO (`warm_start_test_success`).
 3. PPO on `SelectorVecEnv`: N selector episodes advancing together on one batch environment; a
    finished row restarts at once with the next stream episode id of the training range, its
    target drawn from the named target stream.
-4. Evaluation: the deterministic selector (most probable handle) on the held-out test episodes and
-   on the fit episodes (its in-sample score), every target on every episode, beside the elites'
-   open-loop schedules on the same streams.
+4. Evaluation: the deterministic selector (most probable handle or atom, or the Gaussian's mean) on
+   the held-out test episodes and on the fit episodes (its in-sample score), every target on every
+   episode, beside the elites' open-loop schedules on the same streams.
 """
 
 from __future__ import annotations
@@ -24,9 +27,11 @@ import pandas as pd
 from slfm_cli.core.checkpoint import Checkpoint
 from slfm_cli.core.config import ConfigError
 
-from .control import NO_PATH, ControlConfig, control
+from .control import NO_PATH, ControlConfig, control, row_plans, steering_for
 from .rollout import RolloutState
 from .selector import SelectorBatch
+
+BC_TOLERANCE = 0.05  # a noise actor reproduces an elite decision when its mean is this close in every coordinate
 
 
 def _sb3():
@@ -66,7 +71,7 @@ def make_vec_env(batch: SelectorBatch, n_envs: int, episodes: tuple[int, int]):
         def __init__(self):
             self.render_mode = None
             space = gym.spaces.Box(-np.inf, np.inf, (batch.size,), np.float32)
-            super().__init__(n_envs, space, gym.spaces.Discrete(batch.n_handles))
+            super().__init__(n_envs, space, batch.action_space())
             self._next = episodes[0]
             self._actions = None
 
@@ -81,7 +86,7 @@ def make_vec_env(batch: SelectorBatch, n_envs: int, episodes: tuple[int, int]):
             return batch.observe(self.state, self.target, self.slot)
 
         def step_async(self, actions):
-            self._actions = np.asarray(actions, dtype=np.int64).reshape(n_envs)
+            self._actions = np.asarray(actions).reshape(n_envs, *self.action_space.shape)
 
         def step_wait(self):
             self.state = batch.advance(self.runner, self.state, self._actions, self.slot)
@@ -128,7 +133,7 @@ def make_vec_env(batch: SelectorBatch, n_envs: int, episodes: tuple[int, int]):
 
 
 def play(batch: SelectorBatch, choose, episodes: np.ndarray, targets: np.ndarray):
-    """Run `choose(obs, slot) -> handles` on every (episode, target) row; returns per-row reward,
+    """Run `choose(obs, slot) -> actions` on every (episode, target) row; returns per-row reward,
     route and the (obs, action) pairs of every decision."""
     runner, state, target = batch.reset(episodes, targets)
     slot = np.zeros(len(episodes), dtype=np.int64)
@@ -138,29 +143,38 @@ def play(batch: SelectorBatch, choose, episodes: np.ndarray, targets: np.ndarray
         if not live.any() or (slot >= batch.slots).all():
             break
         obs = batch.observe(state, target, slot)
-        handles = np.asarray(choose(obs, slot), dtype=np.int64)
+        actions = np.asarray(choose(obs, slot))
         pairs_obs.append(obs[live])
-        pairs_act.append(handles[live])
-        state = batch.advance(runner, state, handles, slot)
+        pairs_act.append(actions[live])
+        state = batch.advance(runner, state, actions, slot)
         slot += 1
     reward, routes = batch.outcome(state, target)
     return reward, routes, np.concatenate(pairs_obs), np.concatenate(pairs_act)
 
 
+def _actor_actions(model, x, discrete: bool):
+    """The deterministic selector's actions: the most probable option, or the Gaussian's mean."""
+    dist = model.policy.get_distribution(x).distribution
+    return dist.probs.argmax(-1) if discrete else dist.mean
+
+
 def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, seed: int) -> tuple[float, int]:
-    """Fit the actor to the elites' handles (cross-entropy) until it reproduces all of them or `epochs` pass;
-    returns the final training accuracy and the epochs run."""
+    """Fit the actor to the elites' actions until it reproduces all of them or `epochs` pass; returns the final
+    training accuracy (the share of decisions reproduced) and the epochs run."""
     import torch
 
     policy = model.policy
+    discrete = np.issubdtype(actions.dtype, np.integer)
     optimiser = torch.optim.Adam(policy.parameters(), lr=1e-3)
     x = torch.as_tensor(obs, dtype=torch.float32)
-    y = torch.as_tensor(actions, dtype=torch.long)
+    y = torch.as_tensor(actions, dtype=torch.long if discrete else torch.float32)
     generator = torch.Generator().manual_seed(seed)
 
     def accuracy() -> float:
         with torch.no_grad():
-            return float((policy.get_distribution(x).distribution.probs.argmax(-1) == y).float().mean())
+            got = _actor_actions(model, x, discrete)
+            same = got == y if discrete else ((got - y).abs() <= BC_TOLERANCE).all(-1)
+            return float(same.float().mean())
 
     for epoch in range(1, epochs + 1):
         for idx in torch.randperm(len(x), generator=generator).split(256):
@@ -181,16 +195,18 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
 
     sb3, _ = _sb3()
     t0 = time.perf_counter()
-    batch = SelectorBatch(ck, physics, cfg.seed, cfg.every, cfg.slots, zero_noise=cfg.source_noise == "zero")
+    steering = steering_for(ck, cfg)
+    batch = SelectorBatch(ck, physics, cfg.seed, cfg.every, cfg.slots, zero_noise=cfg.source_noise == "zero",
+                          steering=steering)
     open_loop = control(ck, ControlConfig(**{**cfg.to_dict(), "search": warm_start}), physics)
     t_search = time.perf_counter() - t0
-    elites = {row.target: np.array([int(c) for c in row.schedule]) for row in open_loop.itertuples()}
+    elites = {row.target: _elite_actions(steering, row) for row in open_loop.itertuples()}
     fit = np.arange(*cfg.fit_episodes)
     target_ids = np.repeat(np.array([batch.targets.index(t) for t in cfg.targets]), len(fit))
     episodes = np.tile(fit, len(cfg.targets))
     schedule = np.stack([elites[batch.targets[t]] for t in target_ids])
-    elite_handles = lambda obs, slot: schedule[np.arange(len(slot)), np.minimum(slot, cfg.slots - 1)]  # noqa: E731
-    _, _, bc_obs, bc_act = play(batch, elite_handles, episodes, target_ids)
+    elite_actions = lambda obs, slot: schedule[np.arange(len(slot)), np.minimum(slot, cfg.slots - 1)]  # noqa: E731
+    _, _, bc_obs, bc_act = play(batch, elite_actions, episodes, target_ids)
     # SB3 seeds and draws from the global python/numpy/torch RNGs (its design): `slfm control`
     # runs it in a process of its own, so nothing else shares them
     env = make_vec_env(batch, ppo.n_envs, ppo.train_episodes)
@@ -201,7 +217,7 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
 
     def greedy(obs, slot):
         with torch.no_grad():
-            return model.policy.get_distribution(torch.as_tensor(obs)).distribution.probs.argmax(-1).numpy()
+            return _actor_actions(model, torch.as_tensor(obs), steering.categorical).numpy()
 
     def score(episodes: np.ndarray):  # the greedy selector on every (target, episode) row, per target
         ids = np.repeat(np.array([batch.targets.index(t) for t in cfg.targets]), len(episodes))
@@ -226,7 +242,16 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
                      "warm_start_test_success": float(warm_reward.mean()),
                      "schedule": "closed loop", "test_success": float(reward.mean()),
                      "fit_success": float(fit_reward.mean()), "test_routes": pd.Series(routes).value_counts().to_json(),
+                     "test_hits": (reward > 0).tolist(), "handle_schedule": None, "noise_schedule": None,
+                     "budget_candidates": None, "budget_fit_success": None, "budget_test_success": None,
                      **NO_PATH})  # the open-loop schedule's path is not the selector's
     timing = {"search_s": t_search, "bc_s": t_bc, "ppo_s": t_ppo, "bc_accuracy": bc_accuracy, "bc_epochs": bc_epochs,
               "total_s": time.perf_counter() - t0}
     return pd.DataFrame(rows), model, timing
+
+
+def _elite_actions(steering, row) -> np.ndarray:
+    """(slots,) options or (slots, d) noise vectors of an open-loop table row: the actions its selector clones."""
+    if steering.categorical:
+        return steering.parse_options(row.schedule)
+    return row_plans(row).noise[0]

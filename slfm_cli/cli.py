@@ -671,9 +671,20 @@ def control(
     iterations: Annotated[int, typer.Option(help="cem: iterations.")] = 4,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     source_noise: Annotated[str, typer.Option(
-        help="stream (scheduled calls draw their source noise, as free sampling) | zero (they take the forced "
-             "handle's mean, in the searches and the PPO selector alike: a fully scheduled rollout is the same on "
+        help="stream (the draws a schedule does not set at its calls come from the streams, as free sampling) | "
+             "zero (they take fixed values: a forced handle's mean, or with --interface noise the handle drawn at "
+             "the uniform 0.5; in the searches and the PPO selector alike: a fully scheduled rollout is the same on "
              "every stream).")] = "stream",
+    interface: Annotated[str | None, typer.Option(
+        help="What the selector sets: handle (default for methods with handles) | noise (the initial source "
+             "noise: every method; DDPM's per-step noise stays on the streams) | both (handle and noise). Omitted "
+             "for a method without handles: its free-sampling baseline only.")] = None,
+    noise_space: Annotated[str | None, typer.Option(
+        help="--interface noise / both: codebook (one of --atoms noise atoms per slot, drawn once from a named "
+             "stream; default) | continuous (a noise vector per slot, within +-3 per coordinate).")] = None,
+    atoms: Annotated[int | None, typer.Option(
+        help="--noise-space codebook: atoms M (default 4, the paper's K: as many bits per slot as the handle).")
+                     ] = None,
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -687,6 +698,8 @@ def control(
         _fail("--video renders the open-loop searches' schedules; a PPO selector's rollouts need its network")
     try:
         from protocols.control import (
+            DEFAULT_ATOMS,
+            INTERFACES,
             MIN_TEST_EPISODES,
             SEARCHES,
             SOURCE_NOISE,
@@ -717,17 +730,31 @@ def control(
             raise ConfigError(f"--fit-episodes {fit_episodes} and --test-episodes {test_episodes} overlap: the "
                               "test streams must be held out")
         route_list = parse_targets(targets)
+        if interface is not None and interface not in INTERFACES:
+            raise ConfigError(f"--interface must be one of {', '.join(INTERFACES)}, got '{interface}'")
+        if interface in (None, "handle") and (noise_space is not None or atoms is not None):
+            raise ConfigError("--noise-space and --atoms describe the noise a selector sets: they need --interface "
+                              "noise or both")
         from tasks.registry import load_checkpoint
 
         ck = load_checkpoint(checkpoint, expect_task="avoiding")
-        if search is not None and not ck.policy.has_handles:
-            raise ConfigError(f"method '{ck.cfg.method}' has no handles: --search does not apply (omit it for the "
-                              "free-sampling baseline)")
+        steered = interface is not None or ck.policy.has_handles
+        if not steered:
+            given = [name for name, value in (("--search", search), ("--source-noise", source_noise != "stream"))
+                     if value]
+            if given:
+                raise ConfigError(f"method '{ck.cfg.method}' has no handles: {' and '.join(given)} apply to a "
+                                  "search; without --interface noise it runs the free-sampling baseline only")
+        interface = interface or "handle"
+        space = "" if interface == "handle" else noise_space or "codebook"
+        n_atoms = 0 if space != "codebook" else DEFAULT_ATOMS if atoms is None else atoms
+        default_search = "exhaustive" if interface == "handle" or space == "codebook" else "cem"
         eval_seed = ck.cfg.seed if seed is None else check_seed(seed, "--seed")
         cfg = ControlConfig(targets=route_list, every=every, slots=slots,
-                            search=warm_start if search == "ppo" else search or "exhaustive",
+                            search=warm_start if search == "ppo" else search or default_search,
                             fit_episodes=fit, test_episodes=test, population=population, elites=elites,
-                            iterations=iterations, seed=eval_seed, source_noise=source_noise)
+                            iterations=iterations, seed=eval_seed, source_noise=source_noise, interface=interface,
+                            noise_space=space, atoms=n_atoms)
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
             out = _output_dir(out, "--out")
@@ -739,7 +766,7 @@ def control(
                 table, _, timing = train_selector(ck, cfg, ppo, physics, warm_start)
                 extra.update(ppo=ppo.to_dict(), timing=timing)
             else:
-                table = run_control(ck, cfg, physics) if ck.policy.has_handles else free_baseline(ck, cfg, physics)
+                table = run_control(ck, cfg, physics) if steered else free_baseline(ck, cfg, physics)
         finally:
             physics.close()
         table.insert(0, "l3_radius", physics.l3_radius)
@@ -748,11 +775,14 @@ def control(
         table.insert(0, "method", ck.cfg.method)
         tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}") + suffix
         # one table per search and schedule shape, so runs of another kind never overwrite the default's
-        tag += "" if search in (None, "exhaustive") else f"-{search}"
+        tag += "" if search in (None, "exhaustive") or search == default_search else f"-{search}"
         tag += ("" if every == 5 else f"-every{every}") + ("" if slots == 4 else f"-slots{slots}")
         tag += "" if source_noise == "stream" else f"-noise-{source_noise}"
+        # what the selector sets: the handle's tables keep the names they had before the other interfaces
+        tag += "" if interface == "handle" else f"-via-{interface}-{space}"
+        tag += "" if n_atoms in (0, DEFAULT_ATOMS) else f"-m{n_atoms}"
         # the fit streams decide the in-sample form (one stream, 16, ...): each its own table
-        tag += "" if fit == (0, 16) or not ck.policy.has_handles else f"-fit{fit[0]}-{fit[1] - 1}"
+        tag += "" if fit == (0, 16) or not steered else f"-fit{fit[0]}-{fit[1] - 1}"
         target = write_table(table, out / f"avoiding_control-{tag}.parquet", "avoiding_control", ck.cfg.to_dict(),
                              extra)
     except _known_errors() as exc:

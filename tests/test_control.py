@@ -206,8 +206,8 @@ def test_cli_control_writes_one_row_per_target_and_fm_gets_the_free_row(runs, tm
     assert (free.search == "none").all() and free.test_success.isna().all() and free.free_success.notna().all()
     report = CliRunner().invoke(app, ["report", str(tmp_path)])
     assert report.exit_code == 0, report.output
-    rows = [line for line in report.output.splitlines() if line.startswith("| SL-FM | exhaustive | 1 x 5 |")]
-    assert sorted(line.split(" | ")[4] for line in rows) == ["1", "2"]  # the Fit streams column
+    rows = [line for line in report.output.splitlines() if line.startswith("| SL-FM | handle | exhaustive | 1 x 5 |")]
+    assert sorted(line.split(" | ")[5] for line in rows) == ["1", "2"]  # the Fit streams column
 
 
 def test_control_figure_shows_one_whole_run_even_when_another_setting_comes_first(tmp_path):
@@ -246,3 +246,164 @@ def test_with_zero_source_noise_the_in_sample_score_is_the_held_out_score(cks, p
     assert set(table.test_success) <= {0.0, 1.0}  # one deterministic rollout per schedule
     with pytest.raises(ConfigError, match="--source-noise"):
         control(cks["slfm"], ControlConfig(targets=("012",), source_noise="small"), physics)
+
+
+# --- what the selector sets: the handle, the source noise, or both (issue 38) ---------------------------
+
+def _noise(search="exhaustive", **kw):
+    base = dict(targets=("012", "101", "123"), every=5, slots=2, fit_episodes=(0, 3), test_episodes=(100, 104),
+                interface="noise", noise_space="codebook", atoms=3, search=search)
+    return ControlConfig(**{**base, **kw})
+
+
+def test_codebook_atoms_come_from_the_named_stream_and_are_stored(cks, physics):
+    from slfm_cli.core import rng
+
+    cfg = _noise()
+    table = control(cks["fm"], cfg, physics)
+    pd.testing.assert_frame_equal(table, control(cks["fm"], cfg, physics))  # every draw on the keyed streams
+    d = cks["fm"].policy.initial_noise_dim
+    atoms = rng.normal(cfg.seed, np.arange(3), 0, "control/noise-atoms", d)
+    for row in table.itertuples():
+        assert np.array_equal(np.asarray(row.noise_atoms).reshape(3, d), atoms)
+        picked = [int(c) for c in row.schedule]
+        assert np.array_equal(np.asarray(row.noise_schedule).reshape(2, d), atoms[picked])
+        assert row.handle_schedule == [-1, -1] and row.interface == "noise" and row.atoms == 3
+    other_seed = control(cks["fm"], ControlConfig(**{**cfg.to_dict(), "seed": 5}), physics)
+    assert not np.array_equal(np.asarray(other_seed.noise_atoms.iloc[0]), atoms.reshape(-1))
+
+
+def test_noise_codebook_exhaustive_evaluates_exactly_m_to_the_slots_schedules(cks, physics, monkeypatch):
+    import protocols.control as control_mod
+
+    seen = []
+    real = control_mod.rollout_schedules
+
+    def counting(ck, physics_, seed, schedules, episodes, every, *args):
+        seen.append((len(schedules), tuple(episodes)))
+        return real(ck, physics_, seed, schedules, episodes, every, *args)
+
+    monkeypatch.setattr(control_mod, "rollout_schedules", counting)
+    table = control(cks["fm"], _noise(), physics)
+    assert seen[0] == (3 ** 2, (0, 1, 2))  # the search: every schedule on every fit stream, once
+    assert all(row.budget_candidates[-1] == 9 for row in table.itertuples())
+    # the chosen schedule is the best of the nine on the fit streams
+    monkeypatch.setattr(control_mod, "rollout_schedules", real)
+    steering = control_mod.steering_for(cks["fm"], _noise())
+    options = np.array([[a, b] for a in range(3) for b in range(3)])
+    outcomes = real(cks["fm"], physics, 0, steering.option_plans(options), np.arange(3), 5)
+    for row in table.itertuples():
+        rate = ((outcomes.route == row.target) & outcomes.success).groupby(outcomes.schedule).mean()
+        assert row.fit_success == rate.max()
+
+
+def test_best_of_n_curve_ends_at_the_chosen_schedule(cks, physics):
+    for ck, cfg in ((cks["fm"], _noise()), (cks["slfm"], _noise(interface="both", search="cem", population=4,
+                                                                 elites=2, iterations=2))):
+        table = control(ck, cfg, physics)
+        for row in table.itertuples():
+            n = row.budget_candidates
+            assert n == sorted(n) and n[0] == 1 and len(set(n)) == len(n)
+            assert row.budget_test_success[-1] == row.test_success and row.budget_fit_success[-1] == row.fit_success
+            assert list(row.budget_fit_success) == sorted(row.budget_fit_success)  # more candidates never fit worse
+            assert row.test_success == np.mean(row.test_hits) and row.free_success == np.mean(row.free_hits)
+    assert table.schedule.str.fullmatch(r"\d:\d,\d:\d").all()  # (handle, atom) per slot
+
+
+def test_continuous_noise_is_searched_by_cem_within_the_bound(cks, physics):
+    from protocols.control import NOISE_BOUND
+
+    cfg = _noise(noise_space="continuous", atoms=0, search="cem", population=4, elites=2, iterations=2)
+    table = control(cks["fm"], cfg, physics)
+    pd.testing.assert_frame_equal(table, control(cks["fm"], cfg, physics))
+    noise = np.stack([np.asarray(v) for v in table.noise_schedule])
+    assert noise.shape[1] == 2 * cks["fm"].policy.initial_noise_dim and (np.abs(noise) <= NOISE_BOUND).all()
+    assert (table.schedule == "continuous noise").all() and table.noise_atoms.isna().all()
+    with pytest.raises(ConfigError, match="continuous noise needs --search cem"):
+        ControlConfig(targets=("012",), interface="noise", noise_space="continuous")
+
+
+@pytest.mark.parametrize("method,interface,source_noise", [("fm", "noise", "stream"), ("slfm", "noise", "zero"),
+                                                           ("slfm", "both", "stream")])
+def test_deterministic_form_scores_in_sample_what_it_scores_held_out(cks, physics, method, interface, source_noise):
+    """Slots past every episode's end and nothing left to draw at a scheduled call: one rollout per schedule."""
+    cfg = _noise(interface=interface, slots=52, search="cem", population=4, elites=2, iterations=1,
+                 fit_episodes=(0, 1), test_episodes=(1000, 1032), source_noise=source_noise)
+    table = control(cks[method], cfg, physics)
+    assert (table.fit_success == table.test_success).all() and set(table.test_success) <= {0.0, 1.0}
+
+
+def test_with_the_stream_handle_draw_the_noise_interface_is_not_deterministic_on_slfm(cks, physics):
+    whole = np.full((1, 52), -1)
+    noise = np.zeros((1, 52, cks["slfm"].policy.initial_noise_dim))
+    from protocols.control import Plans
+
+    streams = np.arange(8)
+    drawn = rollout_schedules(cks["slfm"], physics, 0, Plans(whole, noise), streams, 5)
+    fixed = rollout_schedules(cks["slfm"], physics, 0, Plans(whole, noise), streams, 5, fixed_handle_draw=True)
+    assert fixed.route.nunique() == 1 and drawn.route.nunique() > 1
+
+
+def test_a_method_without_handles_refuses_handle_and_both(cks, physics, runs, tmp_path):
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+
+    for interface in ("handle", "both"):
+        with pytest.raises(ConfigError, match="no handles"):
+            control(cks["fm"], _noise(interface=interface) if interface == "both"
+                    else ControlConfig(targets=("012",)), physics)
+        result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), "--out", str(tmp_path),
+                                          "--interface", interface, "--targets", "012", "--slots", "1"])
+        assert result.exit_code == 1 and result.output.count("error:") == 1 and "no handles" in result.output
+    result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), "--out", str(tmp_path),
+                                      "--source-noise", "zero", "--targets", "012", "--slots", "1"])
+    assert result.exit_code == 1 and "free-sampling baseline only" in result.output
+    assert not list(tmp_path.glob("*.parquet"))
+
+
+def test_cli_noise_interface_names_its_table_and_the_report_compares_interfaces(runs, tmp_path):
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+    from slfm_cli.report import build_report
+
+    base = ["--targets", "012,123", "--slots", "1", "--fit-episodes", "0-1", "--test-episodes", "1000-1031",
+            "--out", str(tmp_path)]
+    runner = CliRunner()
+    for args in (["--checkpoint", str(runs["slfm"])], ["--checkpoint", str(runs["fm"]), "--interface", "noise"],
+                 ["--checkpoint", str(runs["slfm"]), "--interface", "noise", "--noise-space", "continuous",
+                  "--population", "4", "--elites", "2", "--iterations", "1"]):
+        result = runner.invoke(app, ["control", *args, *base])
+        assert result.exit_code == 0, result.output
+    names = sorted(p.name for p in tmp_path.glob("*.parquet"))
+    assert names == ["avoiding_control-fm-s0-slots1-via-noise-codebook-fit0-1.parquet",
+                     "avoiding_control-slfm-s0-slots1-fit0-1.parquet",
+                     "avoiding_control-slfm-s0-slots1-via-noise-continuous-fit0-1.parquet"]
+    text = build_report([tmp_path], tmp_path)
+    assert "What the selector sets, at equal budget" in text
+    assert "| FM | noise (codebook, M = 4) | exhaustive 1 x 5, held out (2 fit streams) |" in text
+    assert len(list(tmp_path.glob("control_interfaces_pointmass_r0.025_custom_*.png"))) == 1
+    assert len(list(tmp_path.glob("control_budget_pointmass_r0.025_custom_*.png"))) == 1
+
+
+def test_planted_tables_give_the_expected_gap_and_best_of_n_curve():
+    from slfm_cli.report.control import _budget_curve, controllability_gap
+
+    rows = []
+    for seed, (hit, free) in enumerate((([1, 1, 0, 0], [0, 0, 0, 0]), ([1, 1, 1, 1], [1, 0, 0, 0]))):
+        for t in ("000", "012"):
+            rows.append({"seed": seed, "target": t, "test_hits": [bool(h) for h in hit],
+                         "free_hits": [bool(f) for f in free], "budget_candidates": [1, 2, 3],
+                         "budget_fit_success": [0.0, 0.5, 1.0], "budget_test_success": [0.0, 0.25, 0.5 + seed / 2]})
+    table = pd.DataFrame(rows)
+    point, (lo, hi) = controllability_gap(table, "planted")
+    assert point == pytest.approx(((0.5 - 0.0) + (1.0 - 0.25)) / 2)
+    assert lo <= point <= hi and lo >= -1 and hi <= 1
+    # identical streams within every target and seed leave only the seeds to vary
+    same = table.assign(test_hits=[[True] * 4] * 4, free_hits=[[False] * 4] * 4)
+    assert controllability_gap(same, "planted/same") == (1.0, (1.0, 1.0))
+    curve = _budget_curve(table)
+    assert curve.n.tolist() == [1, 2, 3] and curve.fit.tolist() == [0.0, 0.5, 1.0]
+    assert curve.test.tolist() == pytest.approx([0.0, 0.25, 0.75])
+    assert controllability_gap(table.drop(columns=["test_hits"]), "old") is None

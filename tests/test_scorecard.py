@@ -303,3 +303,43 @@ def test_sensitivity_viable_is_not_below_the_base():
     rows = score(tables, [claim("sensitivity_viable", method="slfm", key="loss.beta", values=["0.03", "3"])])
     assert rows.verdict.tolist() == ["reproduced (not below the base)", "lower than the base"]
     assert rows.setting.iloc[0] == "D3IL Panda, preset `cpu`, `loss.beta` 0.03 vs 0.3 (base)"
+
+
+def _control_run(method: str, interface: str, hits: float, seeds=(0, 1), noise_space="", atoms=0) -> pd.DataFrame:
+    """24 targets per seed; the chosen schedules reach every target on a share `hits` of the 32 test streams,
+    free sampling on none."""
+    routes = [f"{a}{b}{c}" for a in "01" for b in "012" for c in "0123"]
+    n_hit = round(hits * 32)
+    rows = [{"method": method, "seed": s, "target": t, "search": "exhaustive", "slots": 4, "every": 5,
+             "source_noise": "stream", "fit_episodes": 16, "interface": interface, "noise_space": noise_space,
+             "atoms": atoms, "fit_success": hits, "test_success": n_hit / 32, "free_success": 0.0,
+             "test_hits": [i < n_hit for i in range(32)], "free_hits": [False] * 32}
+            for s in seeds for t in routes]
+    return pd.DataFrame(rows).assign(**LABELLED)
+
+
+def test_interface_contrasts_read_one_form_on_both_sides():
+    handle = _control_run("slfm", "handle", 0.75)
+    noise = _control_run("fm", "noise", 0.25, noise_space="codebook", atoms=4)
+    tables = {"avoiding_control": pd.concat([handle, noise], ignore_index=True)}
+    params = dict(method="slfm", interface="handle", other="fm", other_interface="noise", other_noise_space="codebook",
+                  atoms=4)
+    reached = score(tables, [claim("control_interface_difference", metric="reached", **params)])
+    assert reached.verdict.tolist() == ["reproduced"] and reached.ours.iloc[0].startswith("+24.0 targets")
+    gap = score(tables, [claim("control_interface_difference", metric="gap", **params)])
+    assert gap.verdict.tolist() == ["reproduced"] and gap.ours.iloc[0].startswith("+0.500")
+    assert "held out (16 fit streams)" in gap.setting.iloc[0]
+    # the rival reaching as much: inconclusive (equal), never reproduced
+    even = {"avoiding_control": pd.concat([handle, noise.assign(test_success=0.75, fit_success=0.75,
+                                                                test_hits=handle.test_hits)], ignore_index=True)}
+    assert score(even, [claim("control_interface_difference", metric="gap", **params)]).verdict.iloc[0].startswith(
+        "inconclusive")
+    # another form on one side only: nothing to compare
+    other_form = {"avoiding_control": pd.concat([handle, noise.assign(fit_episodes=1)], ignore_index=True)}
+    assert score(other_form, [claim("control_interface_difference", metric="reached", **params)]
+                 ).verdict.iloc[0].startswith("not measured")
+    # the paper's breadth claim reads the handle's runs only
+    breadth = score(tables, [claim("control_breadth", 0.917, method="slfm", targets=24)])
+    assert len(breadth) == 2 and breadth.ours.iloc[0].startswith("1.000")
+    fm_breadth = score(tables, [claim("control_breadth", 0.917, method="fm", targets=24)])
+    assert fm_breadth.verdict.iloc[0].startswith("not measured")

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from protocols.control import rollout_schedules
-from protocols.selector import HandleSelectorEnv, SelectorBatch
+from protocols.selector import SelectorBatch, SelectorEnv
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError, build
 from slfm_cli.core.train import train
@@ -43,12 +43,12 @@ def play(env, episode, actions, target=None):
 def test_passes_gymnasiums_env_checker(cks, physics):
     from gymnasium.utils.env_checker import check_env
 
-    check_env(HandleSelectorEnv(cks["slfm"], physics), skip_render_check=True)
+    check_env(SelectorEnv(cks["slfm"], physics), skip_render_check=True)
 
 
 def test_a_played_schedule_is_the_open_loop_schedule(cks, physics):
     """Choosing handles slot by slot gives exactly the rollout `slfm control` scores for that schedule."""
-    env = HandleSelectorEnv(cks["slfm"], physics, every=2, slots=3)
+    env = SelectorEnv(cks["slfm"], physics, every=2, slots=3)
     for episode, schedule in ((3, [0, 2, 1]), (8, [3, 3, 0]), (11, [1, 0, 2])):
         _, reward, info, decisions = play(env, episode, schedule, target="012")
         ref = rollout_schedules(cks["slfm"], physics, 0, np.array([schedule]), np.array([episode]), every=2)
@@ -61,7 +61,7 @@ def test_with_zero_source_noise_a_played_schedule_is_the_deterministic_open_loop
     """The selector forces the handle's mean as `slfm control --source-noise zero` does: the same rollout as
     the open-loop schedule, and, with the slots past any episode's end, the same on every stream."""
     schedule = [0, 1, 2, 3] * 13  # 52 slots x 5 calls
-    env = HandleSelectorEnv(cks["slfm"], physics, slots=len(schedule), zero_noise=True)
+    env = SelectorEnv(cks["slfm"], physics, slots=len(schedule), zero_noise=True)
     traces = []
     for episode in (0, 7):
         trace, reward, info, _ = play(env, episode, schedule, target="012")
@@ -70,12 +70,12 @@ def test_with_zero_source_noise_a_played_schedule_is_the_deterministic_open_loop
         assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
         traces.append(trace)
     np.testing.assert_array_equal(traces[0], traces[1])
-    drawn = HandleSelectorEnv(cks["slfm"], physics, slots=len(schedule))
+    drawn = SelectorEnv(cks["slfm"], physics, slots=len(schedule))
     assert not np.array_equal(play(drawn, 0, schedule)[0], play(drawn, 7, schedule)[0])
 
 
 def test_same_episode_and_actions_give_the_same_trace(cks, physics):
-    env = HandleSelectorEnv(cks["slfm"], physics)
+    env = SelectorEnv(cks["slfm"], physics)
     a = play(env, 5, [1, 2, 3, 0])
     b = play(env, 5, [1, 2, 3, 0])
     np.testing.assert_array_equal(a[0], b[0])
@@ -85,7 +85,7 @@ def test_same_episode_and_actions_give_the_same_trace(cks, physics):
 
 
 def test_observation_holds_the_policy_state_target_and_slot(cks, physics):
-    env = HandleSelectorEnv(cks["slfm"], physics, targets=("012", "101"))
+    env = SelectorEnv(cks["slfm"], physics, targets=("012", "101"))
     obs, info = env.reset(options={"episode": 0, "target": "101"})
     batch = env.batch
     route = obs[batch.obs_size:batch.obs_size + 24]
@@ -98,9 +98,9 @@ def test_observation_holds_the_policy_state_target_and_slot(cks, physics):
 def test_refuses_methods_without_handles_and_bad_actions(cks, physics):
     with pytest.raises(ConfigError, match="no handles"):
         SelectorBatch(cks["fm"], physics, 0)
-    env = HandleSelectorEnv(cks["slfm"], physics)
+    env = SelectorEnv(cks["slfm"], physics)
     env.reset(options={"episode": 0})
-    with pytest.raises(ValueError, match="action must be a handle"):
+    with pytest.raises(ValueError, match="action must lie in Discrete"):
         env.step(4)
 
 
@@ -158,3 +158,75 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
     assert collect([legacy.parent])["avoiding_control"].fit_success.isna().all()
     bad = runner.invoke(app, [*args, "--warm-start", "random", "--out", str(tmp_path / "c")])
     assert bad.exit_code == 1 and "--warm-start must be one of" in bad.output
+
+
+def _noise_steering(ck, space: str):
+    from protocols.control import ControlConfig, steering_for
+
+    atoms = 4 if space == "codebook" else 0
+    cfg = ControlConfig(targets=("012",), interface="noise", noise_space=space, atoms=atoms,
+                        search="exhaustive" if space == "codebook" else "cem")
+    return steering_for(ck, cfg)
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
+# the noise Box is the source's own scale (a fresh PPO actor, mean 0 and s.d. 1, samples the source), not [-1, 1]
+@pytest.mark.filterwarnings("ignore:.*we recommend using a symmetric and normalized space")
+@pytest.mark.parametrize("space", ["codebook", "continuous"])
+def test_the_noise_selector_passes_gymnasiums_env_checker(cks, physics, space):
+    from gymnasium.utils.env_checker import check_env
+
+    for method in ("fm", "slfm"):
+        env = SelectorEnv(cks[method], physics, steering=_noise_steering(cks[method], space))
+        check_env(env, skip_render_check=True)
+        if space == "continuous":
+            assert env.action_space.shape == (cks[method].policy.initial_noise_dim,)
+            assert env.action_space.high.max() == 3.0
+
+
+def test_a_played_noise_schedule_is_the_open_loop_noise_schedule(cks, physics):
+    from protocols.control import Plans
+
+    for space in ("codebook", "continuous"):
+        steering = _noise_steering(cks["fm"], space)
+        env = SelectorEnv(cks["fm"], physics, every=2, slots=3, steering=steering)
+        d = steering.noise_dim
+        actions = [1, 3, 0] if space == "codebook" else [np.full(d, 0.5, np.float32), np.zeros(d, np.float32),
+                                                          np.full(d, -1.0, np.float32)]
+        _, reward, info, _ = play(env, 5, actions, target="012")
+        noise = steering.atoms[np.array(actions)] if space == "codebook" else np.stack(actions).astype(np.float64)
+        ref = rollout_schedules(cks["fm"], physics, 0, Plans(np.full((1, 3), -1), noise[None]), np.array([5]), 2)
+        assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
+
+
+def test_ppo_noise_selector_through_the_command(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="the PPO selector needs the optional extra slfm[rl]")
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+    from slfm_cli.core.tables import read_table
+
+    runner = CliRunner()
+    run = tmp_path / "run"
+    sets = [f"--set={k}" for k in ("data.source=scripted", "env.backend=pointmass", "model.width=16",
+                                   "model.depth=1", "model.head_depth=0", "data.n_demos=24")]
+    assert runner.invoke(app, ["train", "--task", "avoiding", "--method", "fm", *sets, "--epochs", "2", "--out",
+                               str(run), "--no-progress"]).exit_code == 0
+    args = ["control", "--checkpoint", str(run), "--search", "ppo", "--ppo-steps", "64", "--ppo-envs", "8",
+            "--targets", "000,012", "--fit-episodes", "0-1", "--test-episodes", "1000-1031", "--every", "3",
+            "--interface", "noise", "--noise-space", "continuous", "--warm-start", "cem", "--population", "4",
+            "--elites", "2", "--iterations", "1"]
+    tables = []
+    for out in ("a", "b"):
+        result = runner.invoke(app, [*args, "--out", str(tmp_path / out)])
+        assert result.exit_code == 0, result.output
+        name = "avoiding_control-fm-s0-ppo-every3-via-noise-continuous-fit0-1.parquet"
+        table, meta = read_table(tmp_path / out / name)
+        tables.append(table)
+    assert tables[0].equals(tables[1])
+    t = tables[0]
+    assert (t.schedule == "closed loop").all() and (t.interface == "noise").all()
+    assert [len(h) for h in t.test_hits] == [32, 32] and t.test_success.tolist() == [float(np.mean(h)) for h in
+                                                                                    t.test_hits]
+    both = runner.invoke(app, [*args[:-10], "--interface", "both", "--out", str(tmp_path / "c")])
+    assert both.exit_code == 1 and both.output.count("error:") == 1

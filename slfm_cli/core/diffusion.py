@@ -76,6 +76,11 @@ class DiffusionPolicy(Method):
         steps = len(self.sampler.timesteps)
         return self.act_dim * (1 if self.eta == 0.0 else steps + 1)
 
+    @property
+    def initial_noise_dim(self) -> int:
+        """a_T alone: a noise selector sets the starting point; DDPM's per-step noise stays on the streams."""
+        return self.act_dim
+
     def epsilon(self, x: torch.Tensor, k: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
         """eps_theta(a_k, k, s): the predicted noise of noisy actions x at integer timesteps k."""
         t = k.to(x.dtype) / DIFFUSION_STEPS

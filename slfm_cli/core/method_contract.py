@@ -37,7 +37,9 @@ What a method implements
 - optionally `fit_source(actions, seed)` (a data-dependent source fitted before training, with
   randomness from `slfm_cli.core.rng` streams keyed by `seed`), `noise_dim` (how many normals
   `sample` takes per row; a DDPM sampler that draws fresh noise at each of its steps asks for them
-  all here) and `weight_lower_bound(cfg)` (for the memory check before training).
+  all here), `initial_noise_dim` (the leading part of `eps` that starts the sampler, what a noise
+  selector sets; default `noise_dim`) and `weight_lower_bound(cfg)` (for the memory check before
+  training).
 
 What a method may not do
 ------------------------
@@ -107,6 +109,13 @@ class Method(nn.Module, abc.ABC):
     def noise_dim(self) -> int:
         """Standard normals `sample` takes per row as `eps`."""
         return self.act_dim
+
+    @property
+    def initial_noise_dim(self) -> int:
+        """The leading entries of `eps` that make the sampler's starting point: the noise a selector sets
+        through `slfm control --interface noise`. A sampler that also draws fresh noise at its steps (DDPM)
+        returns the size of its initial draw; the per-step rest stays on the caller's streams."""
+        return self.noise_dim
 
     @classmethod
     def weight_lower_bound(cls, cfg: RunConfig) -> int:

@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 from ..core.config import changed_keys, preset_of, with_defaults
 from ..core.provenance import PINNED
 from ..core.tables import META_KEY, TableError, read_table
+from .control import with_interface
 
 # The kinds slfm writes as `KIND-METHOD-sSEED*.parquet` (deploy, sources, replay, control, intervene):
 # a file so named is ours, so losing its metadata or kind is refused, not skipped.
@@ -62,7 +63,8 @@ ROW_KEYS = {
     "avoiding_steps": ("method", "seed", "eval_seed", "episode", "step"),
     "avoiding_interventions": ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"),
     "avoiding_sources": ("method", "seed", "state", "handle_a", "handle_b"),
-    "avoiding_control": ("method", "seed", "search", "slots", "every", "source_noise", "fit_episodes", "target"),
+    "avoiding_control": ("method", "seed", "search", "slots", "every", "source_noise", "fit_episodes", "interface",
+                         "noise_space", "atoms", "target"),
     "crossing_samples": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample"),
     "crossing_paths": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample", "step"),
     "pusht_episodes": ("method", "seed", "eval_seed", "episode"),
@@ -121,6 +123,8 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
                 df = _label_pusht_rows(df, meta, path)
             if kind == "avoiding_control" and "source_noise" not in df.columns:
                 df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
+            if kind == "avoiding_control":
+                df = with_interface(df)
             if kind == "avoiding_control" and "open_loop_fit_success" not in df.columns:
                 # a PPO table made before its selector was scored on the fit streams holds the elites' fit
                 # score there: the selector's in-sample score is not measured

@@ -14,8 +14,9 @@ Verdicts:
   minus the base preset's reaches 0 or above, else *lower than the base*;
 - *not measured*, with the reason, where no table or no method of the harness measures it.
 A claim with `extends = "ID"` is not the paper's: it applies paper claim ID's contrast to a method the
-paper did not run (Diffusion Policy in place of FM); it is scored by the same rules, in its own table
-and its own count, never among the paper's claims. A two-method contrast may name `other_preset`: the other
+paper did not run (Diffusion Policy in place of FM) or asks it of a latent the paper did not steer (a
+policy's source noise beside SL-FM's handle); it is scored by the same rules, in its own table and its
+own count, never among the paper's claims. A two-method contrast may name `other_preset`: the other
 method's side is then read at that preset (its own training length) instead of the claim method's.
 Intervals: the two-level bootstrap (seeds, then episodes / pairs / targets / samples) for means of
 per-unit values; a t-interval over seeds for per-seed statistics (route entropy).
@@ -415,10 +416,14 @@ def _mi_weaker(tables, claim: Claim) -> list[Measured]:
 
 
 def _control_runs(tables, claim: Claim) -> list[tuple[str, pd.DataFrame]]:
+    """The paper's selector: runs whose schedules set the handle, per setting and form."""
+    from .control import with_interface
+
     rows = tables.get("avoiding_control")
     if rows is None:
         return []
-    rows = rows[(rows.method == claim.params["method"]) & (rows.search != "none")]
+    rows = with_interface(rows)
+    rows = rows[(rows.method == claim.params["method"]) & (rows.search != "none") & (rows.interface == "handle")]
     out = []
     for label, setting in _avoiding_settings(rows, [claim.params["method"]]):
         for (search, slots, every, noise, n_fit), g in setting.groupby(FORM, sort=True):
@@ -464,6 +469,68 @@ def _control_free(tables, claim: Claim) -> list[Measured]:
         out.append(Measured(label, float(per_seed.mean()), _spread_text(per_seed, (lo, hi)),
                             value_verdict(claim.paper, (lo, hi), float(g.free_success.mean()))))
     return out
+
+
+def _interface_rows(rows: pd.DataFrame, method: str, interface: str, noise_space: str, atoms: int | None
+                    ) -> pd.DataFrame:
+    mine = rows[(rows.method == method) & (rows.interface == interface) & (rows.search != "none")]
+    if interface != "handle":
+        mine = mine[mine.noise_space == noise_space]
+        if atoms is not None:
+            mine = mine[mine.atoms == atoms]
+    return mine
+
+
+def _control_interface_difference(tables, claim: Claim) -> list[Measured]:
+    """One interface's route control against another's at equal budget: per setting and form (the same search,
+    schedule shape, source noise and fit streams on both sides), the difference in targets reached on held-out
+    streams (two-level bootstrap over seeds and targets) or in the controllability gap (hierarchical bootstrap
+    over seeds, targets and test streams, independent per side)."""
+    from .control import REACHED, controllability_gap, form_text, with_interface
+
+    rows = tables.get("avoiding_control")
+    if rows is None:
+        return []
+    rows = with_interface(rows)
+    p = claim.params
+    atoms = p.get("atoms")
+    out = []
+    for label, setting in _avoiding_settings(rows, [p["method"], p["other"]]):
+        a_all = _interface_rows(setting, p["method"], p["interface"], p.get("noise_space", ""), atoms)
+        b_all = _interface_rows(setting, p["other"], p["other_interface"], p.get("other_noise_space", ""), atoms)
+        for form, a in a_all.groupby(FORM, sort=True):
+            b = b_all[b_all[FORM].eq(pd.Series(form, index=FORM)).all(axis=1)]
+            if b.empty:
+                continue
+            where = f"{label}, {form_text(*form)}"
+            purpose = f"scorecard/{claim.id}/{where}"
+            if p["metric"] == "reached":
+                a, b = (g.assign(reached=(g.test_success >= REACHED).astype(float),
+                                 target_id=g.target.astype("category").cat.codes) for g in (a, b))
+                diff, interval = _difference(a, b, "reached", "target_id", purpose)
+                diff *= a.groupby("seed").size().mean()  # in targets, not as a share of them
+                n = a.groupby("seed").size().mean()
+                interval = (interval[0] * n, interval[1] * n)
+                text = f"{diff:+.1f} targets [{interval[0]:+.1f}, {interval[1]:+.1f}] ({_sides(a, b)})"
+                out.append(Measured(where, diff, text, direction_verdict(interval)))
+                continue
+            ga, gb = controllability_gap(a, f"{purpose}/a"), controllability_gap(b, f"{purpose}/b")
+            if ga is None or gb is None:
+                out.append(Measured(where, None, "—", "not measured: a table without per-stream outcomes"))
+                continue
+            diff = ga[0] - gb[0]
+            reps_text = _gap_difference_interval(a, b, purpose)
+            out.append(Measured(where, diff, _difference_text(diff, reps_text, _sides(a, b)),
+                                direction_verdict(reps_text)))
+    return out
+
+
+def _gap_difference_interval(a: pd.DataFrame, b: pd.DataFrame, purpose: str) -> tuple[float, float]:
+    from .control import controllability_gap_replicates
+
+    reps = controllability_gap_replicates(a, f"{purpose}/a") - controllability_gap_replicates(b, f"{purpose}/b")
+    lo, hi = np.percentile(reps, [2.5, 97.5])
+    return float(lo), float(hi)
 
 
 def _crossing(tables, claim: Claim) -> list[Measured]:
@@ -589,12 +656,13 @@ MEASURES = {
     "intervention": _intervention, "intervention_difference": _intervention_difference,
     "mi_peak_before_level": _mi_before_level, "mi_peak_later": _mi_later, "mi_peak_weaker": _mi_weaker,
     "control_breadth": _control_breadth, "control_free": _control_free,
+    "control_interface_difference": _control_interface_difference,
     "crossing": _crossing, "crossing_difference": _crossing_difference,
     "sensitivity_difference": _sensitivity_difference, "sensitivity_viable": _sensitivity_viable,
     "not_run": _not_run,
 }
 DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
-                      "crossing_difference", "sensitivity_difference"}
+                      "crossing_difference", "sensitivity_difference", "control_interface_difference"}
 OTHER_PRESET_MEASURES = {"avoiding_success_difference", "intervention_difference"}
 # Why a measure found nothing, where every claim it scores fails for the same reason (a claim's own wins).
 UNMEASURED_REASONS = dict.fromkeys(("sensitivity_difference", "sensitivity_viable"),
@@ -639,7 +707,8 @@ def _extension_part(rows: pd.DataFrame, level: str) -> list[str]:
         return []
     return [f"{level} Beyond the paper: its contrasts against other methods", "",
             "Not claims of the paper and not counted above: each row applies one of the paper's contrasts (named "
-            "under Where) to a method the paper did not run, scored by the same rules "
+            "under Where) to a method the paper did not run, or to a latent it did not steer (the source noise "
+            "beside the handle), scored by the same rules "
             f"({len(rows)} row{'s' if len(rows) != 1 else ''}: {_counts(rows)}).", "", *_table(rows)]
 
 
