@@ -242,16 +242,22 @@ def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray 
     episode, route, success)."""
     plans = schedules if isinstance(schedules, Plans) else Plans(np.asarray(schedules, dtype=np.int64))
     n_s, n_e = len(plans), len(episodes)
-    rows_schedule = np.repeat(np.arange(n_s), n_e)
-    rows_episode = np.tile(episodes, n_s)
-    handles, noise = _per_call(plans, rows_schedule, every)
-    runner = Rollouts(ck, seed, AvoidingEnv(len(rows_episode), physics))
-    free = (plans.handles < 0).all() and plans.noise is None
+    # a schedule drawn twice (a converging CEM) is rolled out once: its rollouts are a function of it and the stream
+    key = plans.handles.astype(np.float64)
+    if plans.noise is not None:
+        key = np.concatenate([key, plans.noise.reshape(n_s, -1)], axis=1)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    unique = plans.take(first)
+    rows_unique = np.repeat(np.arange(len(unique)), n_e)
+    handles, noise = _per_call(unique, rows_unique, every)
+    runner = Rollouts(ck, seed, AvoidingEnv(len(rows_unique), physics))
+    free = (unique.handles < 0).all() and unique.noise is None
     plan = None if free else OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw)  # free: deployment
-    state = runner.run(runner.initial(rows_episode), schedule=plan)
-    return pd.DataFrame({"schedule": rows_schedule, "episode": rows_episode,
-                         "route": [route_string(d) for d in state.env.route_digits],
-                         "success": state.env.success.copy()})
+    state = runner.run(runner.initial(np.tile(episodes, len(unique))), schedule=plan)
+    at = (np.repeat(inverse.reshape(-1), n_e) * n_e + np.tile(np.arange(n_e), n_s))
+    routes = np.array([route_string(d) for d in state.env.route_digits], dtype=object)
+    return pd.DataFrame({"schedule": np.repeat(np.arange(n_s), n_e), "episode": np.tile(episodes, n_s),
+                         "route": routes[at], "success": state.env.success[at]})
 
 
 def schedule_paths(ck: Checkpoint, physics, seed: int, schedules: np.ndarray | Plans, episodes: np.ndarray,

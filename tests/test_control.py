@@ -407,3 +407,13 @@ def test_planted_tables_give_the_expected_gap_and_best_of_n_curve():
     assert curve.n.tolist() == [1, 2, 3] and curve.fit.tolist() == [0.0, 0.5, 1.0]
     assert curve.test.tolist() == pytest.approx([0.0, 0.25, 0.75])
     assert controllability_gap(table.drop(columns=["test_hits"]), "old") is None
+
+
+def test_a_schedule_drawn_twice_is_rolled_out_once_with_the_same_outcomes(cks, physics):
+    schedules = np.array([[1, 2], [0, 3], [1, 2], [1, 2]])
+    together = rollout_schedules(cks["slfm"], physics, 0, schedules, np.array([4, 9]), 5)
+    for i, s in enumerate(schedules):
+        alone = rollout_schedules(cks["slfm"], physics, 0, s[None], np.array([4, 9]), 5)
+        mine = together[together.schedule == i].reset_index(drop=True)
+        assert mine.route.tolist() == alone.route.tolist() and mine.success.tolist() == alone.success.tolist()
+    assert together.schedule.tolist() == [0, 0, 1, 1, 2, 2, 3, 3] and together.episode.tolist() == [4, 9] * 4
