@@ -28,15 +28,16 @@ RESULT_SUFFIXES = (".md", ".png", ".mp4")
 
 def cli_reference_markdown() -> str:
     """The Markdown reference of every `slfm` command and option, from the Typer app itself."""
-    import click
     import typer
     from typer.cli import get_docs_for_click
+    from typer.core import MARKUP_MODE_KEY
 
     from slfm_cli.cli import app
 
     command = typer.main.get_command(app)
-    text = get_docs_for_click(obj=command, ctx=click.Context(command, info_name="slfm"), name="slfm",
-                              title="CLI reference")
+    ctx = typer.Context(command, info_name="slfm")
+    ctx.ensure_object(dict)[MARKUP_MODE_KEY] = app.rich_markup_mode  # as `typer ... utils docs` sets it
+    text = get_docs_for_click(obj=command, ctx=ctx, name="slfm", title="CLI reference")
     title, _, body = text.partition("\n")
     return (f"{title}\n\nGenerated from the `slfm` command's own help at every build of this site "
             "(`scripts/mkdocs_hooks.py`); `slfm COMMAND --help` prints the same.\n" + body)

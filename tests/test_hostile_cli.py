@@ -99,7 +99,7 @@ def test_a_model_whose_weights_and_adam_state_exceed_the_memory_limit_is_refused
 
 
 def test_train_refuses_the_battery_model_with_one_line_before_building_it(tmp_path, monkeypatch):
-    monkeypatch.setattr(config, "physical_memory", lambda: 24 * 2**30)  # the project's machine
+    monkeypatch.setattr(config, "physical_memory", lambda: 24 * 2**30)  # the CI machines' 24 GiB
     result = runner.invoke(app, ["train", "--out", str(tmp_path / "run"), "--set", "model.width=8192", "--set",
                                  "model.depth=64", "--set", "model.head_depth=64", "--epochs", "1"])
     single_error(result, "195.0 GiB")

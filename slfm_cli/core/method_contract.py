@@ -128,13 +128,13 @@ class Method(nn.Module, abc.ABC):
         """Actions for a batch of states, from the caller's draws (see the module docstring)."""
 
 
-# Rows per policy evaluation in closed-loop rollouts. CPU GEMM kernels (MKL here) take a
-# different path, with different rounding, for calls of very few rows (up to 11 rows on the
-# project's machine; every call size from 12 to 960 gave each row the same bits), so an episode
-# alone would not replay bit for bit what it did inside a batch. Every call is padded to a
-# multiple of ROW_TILE rows, which keeps each row's numbers independent of which and how many
-# other rows share its call (tested) while a full batch still runs as one large GEMM per layer.
-# 32 leaves a margin for CPUs whose small-call path reaches further.
+# Rows per policy evaluation in closed-loop rollouts. CPU GEMM kernels (MKL here) take a different
+# path, with different rounding, for calls of very few rows (up to 11 rows on an Intel Xeon of the
+# Sapphire Rapids class, AVX-512; every call size from 12 to 960 gave each row the same bits), so an
+# episode alone would not replay bit for bit what it did inside a batch. Every call is padded to a
+# multiple of ROW_TILE rows, which keeps each row's numbers independent of which and how many other
+# rows share its call (tested) while a full batch still runs as one large GEMM per layer. 32 leaves
+# a margin for CPUs whose small-call path reaches further.
 ROW_TILE = 32
 
 
