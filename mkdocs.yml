@@ -56,55 +56,55 @@ nav:
     - results/index.md
     - Result tables: results/tables.md
     - "Avoiding, cpu preset":
-      - results/avoiding-d3il.md
+      - Summary: results/avoiding-d3il.md
       - Report: results/avoiding-d3il/report.md
       - Scorecard: results/avoiding-d3il/reproduction.md
     - "Avoiding, paper preset": results/avoiding-d3il-paper.md
     - "Paper preset seed 1 on AVX2":
-      - results/avoiding-d3il-paper-s1-avx2.md
+      - Summary: results/avoiding-d3il-paper-s1-avx2.md
       - Report: results/avoiding-d3il-paper-s1-avx2/report.md
       - Scorecard: results/avoiding-d3il-paper-s1-avx2/reproduction.md
     - "One CPU kind: control and sensitivity":
-      - results/avoiding-d3il-avx512.md
+      - Summary: results/avoiding-d3il-avx512.md
       - Report: results/avoiding-d3il-avx512/report.md
       - Scorecard: results/avoiding-d3il-avx512/reproduction.md
     - "cpu seed 0 on AVX2":
-      - results/avoiding-d3il-rerun.md
+      - Summary: results/avoiding-d3il-rerun.md
       - Report: results/avoiding-d3il-rerun/report.md
       - Scorecard: results/avoiding-d3il-rerun/reproduction.md
     - "One setting changed": results/avoiding-d3il-settings.md
     - "Source separation": results/avoiding-d3il-sources.md
     - "Intervention window":
-      - results/avoiding-d3il-window.md
+      - Summary: results/avoiding-d3il-window.md
       - "Report, window 1": results/avoiding-d3il-window/window1/report.md
       - "Report, window 10": results/avoiding-d3il-window/window10/report.md
     - "Diffusion Policy, 1000 epochs": results/avoiding-d3il-dp.md
     - "Diffusion Policy, EMA": results/avoiding-d3il-dp-ema.md
     - "Diffusion Policy, seed 0 to 3000 epochs":
-      - results/avoiding-d3il-dp-length.md
+      - Summary: results/avoiding-d3il-dp-length.md
       - Report: results/avoiding-d3il-dp-length/report.md
     - "Diffusion Policy, 3000 epochs": results/avoiding-d3il-dp-3000.md
     - "Diffusion Policy, 4000 epochs": results/avoiding-d3il-dp-4000.md
     - "Diffusion Policy, 5000 epochs": results/avoiding-d3il-dp-5000.md
     - "Avoiding, point mass":
-      - results/avoiding-pointmass.md
+      - Summary: results/avoiding-pointmass.md
       - Report: results/avoiding-pointmass/report.md
       - Scorecard: results/avoiding-pointmass/reproduction.md
     - "Crossing diagnostic":
-      - results/crossing.md
+      - Summary: results/crossing.md
       - Report: results/crossing/report.md
       - Scorecard: results/crossing/reproduction.md
       - "Report, state variant": results/crossing/state-variant/report.md
       - "Scorecard, state variant": results/crossing/state-variant/reproduction.md
     - "PushT, 200 epochs":
-      - results/pusht.md
+      - Summary: results/pusht.md
       - Report: results/pusht/report.md
       - Scorecard: results/pusht/reproduction.md
     - "PushT, fixed source scale":
-      - results/pusht-iso.md
+      - Summary: results/pusht-iso.md
       - Report: results/pusht-iso/report.md
     - "PushT, training length":
-      - results/pusht-length.md
+      - Summary: results/pusht-length.md
       - Report: results/pusht-length/report.md
       - Scorecard: results/pusht-length/reproduction.md
   - Benchmarks: benchmarks.md
