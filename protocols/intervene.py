@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from slfm_cli.core.checkpoint import Checkpoint
+from slfm_cli.core.checkpoint import Checkpoint, training_provenance
 from slfm_cli.core.config import ConfigError
 from slfm_cli.core.tables import read_table, write_table
 from tasks.avoiding import AvoidingEnv, route_string
@@ -514,7 +514,8 @@ def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict
         table.insert(0, "method", ck.cfg.method)
         timing["total_s"] = time.perf_counter() - t0
         target = out_dir / f"{kind}-{tag}.parquet"
-        write_table(table, target, kind, ck.cfg.to_dict(), {"intervene": cfg.to_dict(), "timing": timing})
+        write_table(table, target, kind, ck.cfg.to_dict(), {"intervene": cfg.to_dict(), "timing": timing,
+                                                            **training_provenance(ck)})
         _discard_parts(parts)
     finally:
         os.close(lock)

@@ -350,7 +350,8 @@ def deploy(
         tag += "" if cfg.model.n_steps == trained_steps else f"-steps{cfg.model.n_steps}"
         # the tables of one deployment share its id (the run's config and this instant, hashed: no random
         # draw) and are committed as one unit (see commit_tables)
-        extra = {"checkpoint": str(checkpoint), "eval_seed": eval_seed, "deployment": ck_mod.new_run_id(cfg)}
+        extra = {"checkpoint": str(checkpoint), "eval_seed": eval_seed, "deployment": ck_mod.new_run_id(cfg),
+                 **ck_mod.training_provenance(ck)}
         if cfg.task == "crossing":
             from protocols.crossing_eval import sample_crossing
 
@@ -555,7 +556,10 @@ def sources(
 
             table["backend"], table["l3_radius"] = evaluation_backend(ck.cfg.env.backend, ck.cfg.env.l3_radius)
         target = _output_dir(out, "--out") / f"{ck.cfg.task}_sources-{ck.cfg.method}-s{ck.cfg.seed}.parquet"
-        write_table(table, target, f"{ck.cfg.task}_sources", ck.cfg.to_dict(), {"checkpoint": str(checkpoint)})
+        from slfm_cli.core.checkpoint import training_provenance
+
+        write_table(table, target, f"{ck.cfg.task}_sources", ck.cfg.to_dict(),
+                    {"checkpoint": str(checkpoint), **training_provenance(ck)})
     except _known_errors() as exc:
         _fail(str(exc))
     ratio = (table.handle_shift_rms / table.noise_shift_rms).mean()
@@ -758,7 +762,9 @@ def control(
         physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
         try:
             out = _output_dir(out, "--out")
-            extra = {"control": cfg.to_dict(), "checkpoint": str(checkpoint)}
+            from slfm_cli.core.checkpoint import training_provenance
+
+            extra = {"control": cfg.to_dict(), "checkpoint": str(checkpoint), **training_provenance(ck)}
             if search == "ppo":
                 from protocols.selector_ppo import PPOConfig, train_selector
 

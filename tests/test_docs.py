@@ -221,3 +221,27 @@ def test_no_text_names_a_machine_or_run_relative_to_when_it_was_written():
                                     "in a later session", "on one core here", "the default now"])
 def test_the_wording_check_catches_relative_phrases(phrase):
     assert RELATIVE_WORDING.search(f"trained {phrase} with mujoco 4.1.0")
+
+
+# --- the same run in two folders ------------------------------------------------------------------
+
+def test_results_readme_names_every_pair_of_folders_holding_the_same_run():
+    """Two committed episode tables with identical rows are one trained policy made twice: the results index
+    must say so, or a reader takes them for two replications."""
+    import hashlib
+
+    import pyarrow.parquet as pq
+
+    columns = ["method", "seed", "episode", "success", "steps", "route"]
+    by_rows: dict[str, list[str]] = {}
+    for path in tracked("results/*_episodes-*.parquet"):
+        table = pq.read_table(path, columns=[c for c in columns if c in pq.read_schema(path).names])
+        digest = hashlib.sha256(repr(table.to_pydict()).encode()).hexdigest()
+        by_rows.setdefault(digest, []).append(str(path.relative_to(ROOT / "results")))
+    section = (ROOT / "results" / "README.md").read_text().split("## Same runs in two folders", 1)
+    assert len(section) == 2, "results/README.md has no 'Same runs in two folders' section"
+    named = section[1].split("\n## ", 1)[0]
+    for paths in by_rows.values():
+        if len(paths) > 1:
+            for path in paths:
+                assert f"`{path}`" in named, f"{path} holds the same rows as {paths}: name the pair"

@@ -82,3 +82,51 @@ def test_each_route_control_form_is_its_own_row():
     found = mixed_rows({"avoiding_control": rows})
     assert len(found) == 1 and found[0]["row"]["fit_episodes"] == 1
     assert found[0]["made"] == {("torch 2.13.0+cpu", "AVX2"): [0], ("torch 2.13.0+cpu", "AVX512"): [1]}
+
+
+def test_a_checkpoint_records_the_machines_that_trained_its_epochs(tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+    from slfm_cli.core import checkpoint
+    from slfm_cli.core.provenance import machine
+
+    run, out = tmp_path / "run", tmp_path / "out"
+    base = ["train", "--task", "crossing", "--method", "fm", "--out", str(run), "--no-progress",
+            "--set", "model.width=16", "--set", "model.depth=1", "--set", "train.checkpoint_every=1"]
+    assert CliRunner().invoke(app, [*base, "--epochs", "2"]).exit_code == 0
+    here = machine()
+    assert checkpoint.load(run).meta["training_machines"] == [
+        {"machine": here, "first_epoch": 1, "last_epoch": 2, "recorded": True}]
+    other = {"cpu": "Intel(R) Xeon(R) Platinum 8480+", "torch_cpu_capability": "AVX512"}
+    monkeypatch.setattr(checkpoint, "machine", lambda: other)  # the run resumed on another kind of machine
+    assert CliRunner().invoke(app, [*base, "--epochs", "4", "--resume"]).exit_code == 0
+    trained = checkpoint.load(run).meta["training_machines"]
+    assert trained == [{"machine": here, "first_epoch": 1, "last_epoch": 2, "recorded": True},
+                       {"machine": other, "first_epoch": 3, "last_epoch": 4, "recorded": True}]
+    monkeypatch.undo()
+    result = CliRunner().invoke(app, ["deploy", "--checkpoint", str(run), "--out", str(out), "--samples", "20"])
+    assert result.exit_code == 0, result.output
+    from slfm_cli.core.tables import read_table_meta
+
+    assert read_table_meta(out / "crossing_samples-fm-s0.parquet")["training_machines"] == trained
+
+
+def test_a_table_deployed_from_a_checkpoint_trained_elsewhere_names_both_machines(tmp_path):
+    from slfm_cli.report.provenance import provenance_section
+
+    made = stamp()
+    trained_elsewhere = [{"machine": {"cpu": "Intel Xeon", "torch_cpu_capability": "AVX512"}, "first_epoch": 1,
+                          "last_epoch": 10, "recorded": True}]
+    for seed, extra in ((0, {}), (1, {"training_machines": trained_elsewhere})):
+        write_table(episodes(seed), tmp_path / f"avoiding_episodes-fm-s{seed}.parquet", "avoiding_episodes",
+                    {**CONFIG, "seed": seed}, {"eval_seed": seed, "backend": "pointmass", "l3_radius": 0.025,
+                                               **extra})
+    tables = collect([tmp_path])
+    rows = tables["avoiding_episodes"]
+    assert rows[rows.seed == 1].trained_on.iloc[0] == "Intel Xeon (AVX512)"
+    assert rows[rows.seed == 1].cpu_kind.iloc[0] == "Intel Xeon (AVX512)"
+    assert rows[rows.seed == 0].cpu_kind.iloc[0] == rows[rows.seed == 0].machine.iloc[0]  # unrecorded: as deployed
+    text = provenance_section(tables)
+    deployed = f"{made['machine']['cpu']} ({made['machine']['torch_cpu_capability']})"
+    assert f"1: {rows.made_with.iloc[0]}, deployed on {deployed}, trained on Intel Xeon (AVX512)" in text

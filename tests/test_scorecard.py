@@ -138,7 +138,8 @@ def test_intervention_cells_and_their_guarded_contrast():
     cell = score(tables, [claim("intervention", 0.9, method="slfm", intervention="change_handle",
                                 metric="route_changed")])
     # the cell names where its own method decided, not a median pooled with FM's start-state decisions
-    assert cell.verdict.tolist() == ["reproduced"] and "rule `band` (median decision step 4)" in cell.setting.iloc[0]
+    assert cell.verdict.iloc[0].startswith("consistent (underpowered")  # 40 states: wider than the margin
+    assert "rule `band` (median decision step 4)" in cell.setting.iloc[0]
     contrast = claim("intervention_difference", 0.144, method="slfm", intervention="change_handle", other="fm",
                      other_intervention="noise_resample", metric="route_changed")
     assert verdicts(tables, contrast)[0].startswith("not comparable: rule definitions differ")
@@ -236,13 +237,51 @@ def test_extensions_are_scored_apart_from_the_papers_claims(tmp_path):
 
 
 def test_a_difference_names_the_cpu_kinds_when_its_sides_differ():
-    a = episodes("slfm", 0.9).assign(machine="AMD EPYC (AVX2)")
-    b = episodes("fm", 0.6).assign(machine="Intel Xeon (AVX512)")
+    a = episodes("slfm", 0.9).assign(cpu_kind="AMD EPYC (AVX2)")
+    b = episodes("fm", 0.6).assign(cpu_kind="Intel Xeon (AVX512)")
     c = claim("avoiding_success_difference", 0.027, method="slfm", other="fm")
-    ours = score({"avoiding_episodes": pd.concat([a, b])}, [c]).ours.iloc[0]
-    assert ours.endswith("(3 / 3 seeds; made on AMD EPYC (AVX2) / Intel Xeon (AVX512))")
-    same = score({"avoiding_episodes": pd.concat([a, b.assign(machine="AMD EPYC (AVX2)")])}, [c]).ours.iloc[0]
+    rows = score({"avoiding_episodes": pd.concat([a, b])}, [c])
+    assert len(rows) == 1  # no kind trained both sides: no one-kind row
+    assert rows.ours.iloc[0].endswith("(3 / 3 seeds; trained on AMD EPYC (AVX2) / Intel Xeon (AVX512))")
+    same = score({"avoiding_episodes": pd.concat([a, b.assign(cpu_kind="AMD EPYC (AVX2)")])}, [c]).ours.iloc[0]
     assert same.endswith("(3 / 3 seeds)")
+
+
+def test_a_contrast_of_seeds_trained_on_two_kinds_is_also_read_within_each_kind():
+    kinds = {0: "AMD EPYC (AVX2)", 1: "AMD EPYC (AVX2)", 2: "Intel Xeon (AVX512)"}
+    a = episodes("slfm", 0.9).assign(cpu_kind=lambda d: d.seed.map(kinds))
+    b = episodes("fm", 0.6).assign(cpu_kind=lambda d: d.seed.map(kinds))
+    rows = score({"avoiding_episodes": pd.concat([a, b])},
+                 [claim("avoiding_success_difference", 0.027, method="slfm", other="fm")])
+    assert rows.setting.tolist() == ["D3IL Panda, preset `cpu`",
+                                     "D3IL Panda, preset `cpu`; trained on AMD EPYC (AVX2) only",
+                                     "D3IL Panda, preset `cpu`; trained on Intel Xeon (AVX512) only"]
+    assert rows.ours.iloc[1].endswith("(2 / 2 seeds)") and rows.ours.iloc[2].endswith("(1 / 1 seeds)")
+
+
+@pytest.mark.parametrize(("lo", "hi", "verdict"), [
+    (0.776, 0.874, "reproduced"),  # the whole interval within +-0.05 of 0.825 (its edges included)
+    (0.775, 0.875, "reproduced"),
+    (0.83, 0.87, "reproduced"),  # within the margin, though it misses the paper's number
+    (0.70, 0.90, "consistent (underpowered"),  # holds 0.825, wider than the margin
+    (0.876, 0.95, "higher"),  # misses it above, beyond the margin
+    (0.70, 0.82, "lower")])
+def test_the_equivalence_rule_at_the_margins_edges(lo, hi, verdict):
+    from slfm_cli.report.scorecard import value_verdict
+
+    got = value_verdict(0.825, (lo, hi), (lo + hi) / 2, 0.05, 3)
+    assert got.startswith(verdict), got
+
+
+def test_an_underpowered_verdict_says_how_many_seeds_would_decide_it():
+    from slfm_cli.report.scorecard import seeds_needed, value_verdict
+
+    # a bootstrap interval of half-width 0.1 around the paper's number: 0.05 needs four times the seeds
+    assert seeds_needed(3, (0.725, 0.925), 0.825, 0.825, 0.05) == 12
+    assert "about 12 seeds would decide it" in value_verdict(0.825, (0.725, 0.925), 0.825, 0.05, 3)
+    # a t-interval over seeds: t(n-1) s / sqrt(n) <= 0.05 at s = 0.1 first holds at n = 18
+    per_seed = np.array([0.725, 0.825, 0.925])
+    assert seeds_needed(3, (0.577, 1.073), 0.825, 0.825, 0.05, per_seed) == 18
 
 
 def test_other_preset_reads_the_other_side_at_its_own_training_length():
@@ -343,3 +382,66 @@ def test_interface_contrasts_read_one_form_on_both_sides():
     assert len(breadth) == 2 and breadth.ours.iloc[0].startswith("1.000")
     fm_breadth = score(tables, [claim("control_breadth", 0.917, method="fm", targets=24)])
     assert fm_breadth.verdict.iloc[0].startswith("not measured")
+
+
+def depth_pairs(method: str, kind: str, open_changed: float, closed_changed: float, n: int = 40, n_open: int = 10):
+    """Pairs at y >= -0.15: the first n_open states of each seed decided with the level-1 digit still open."""
+    rows = []
+    for seed in (0, 1):
+        for s in range(n):
+            is_open = s < n_open
+            share = open_changed if is_open else closed_changed
+            k = s if is_open else s - n_open
+            changed = k < share * (n_open if is_open else n - n_open)
+            rows.append({"method": method, "seed": seed, "state_id": s, "decision_rule": "depth>=-0.15",
+                         "decision_depth": -0.15, "decision_step": 20, "intervention": kind, "handle_a": 0,
+                         "handle_b": 1, "route_a": "000", "route_b": "012" if changed else "000",
+                         "route_at_decision": "---" if is_open else "0--", "success_a": True, "success_b": True,
+                         "future_sep_m": 0.1, "entropy_threshold": 0.0, "min_prefix_calls": 0, "window": 5})
+    return pd.DataFrame(rows).assign(**LABELLED)
+
+
+def test_a_depth_contrast_is_also_read_on_the_states_whose_digit_is_open():
+    handle = depth_pairs("slfm", "change_handle", open_changed=1.0, closed_changed=0.0)
+    noise = depth_pairs("fm", "noise_resample", open_changed=0.0, closed_changed=0.5)
+    tables = {"avoiding_interventions": pd.concat([handle, noise])}
+    contrast = claim("intervention_difference", 0.144, method="slfm", intervention="change_handle", other="fm",
+                     other_intervention="noise_resample", metric="route_changed")
+    rows = score(tables, [contrast])
+    all_states, opened = rows.itertuples()
+    assert "decision at y >= -0.15, all states (80 / 80)" in all_states.setting
+    assert "before level" not in all_states.setting
+    assert all_states.ours.startswith("-0.125")
+    # only the 10 open states of each seed: the handle changes every route there, the noise none
+    assert "L1 digit open (20 / 20 states)" in opened.setting
+    assert opened.ours.startswith("+1.000") and opened.verdict == "reproduced"
+    # the protocol section of report.md reads them alike
+    from slfm_cli.report.protocol import intervention_section
+
+    text = intervention_section(pd.concat([handle, noise]))
+    assert "SL-FM handle − FM noise resampling (L1 digit open: 20 / 20 states)" in text
+    assert "SL-FM handle − FM noise resampling (all states: 80 / 80 states)" in text
+
+
+def pusht(method: str, coverage: float, recipe: str, seeds=(0, 1), n: int = 50) -> pd.DataFrame:
+    return pd.DataFrame([{"method": method, "seed": s, "episode": e, "max_coverage": coverage + 0.01 * (e % 3 - 1),
+                          "recipe": recipe} for s in seeds for e in range(n)])
+
+
+def test_the_column_best_claim_reads_every_method_at_one_recipe():
+    column = ["fm", "cpd", "mm-fm", "modal-coupling", "z-field"]
+    at_200 = pd.concat([pusht("slfm", 0.80, "cpu, 200 epochs"), pusht("z-field", 0.91, "cpu, 200 epochs"),
+                        *[pusht(m, 0.6, "cpu, 200 epochs") for m in ("fm", "cpd", "mm-fm", "modal-coupling")]])
+    at_1000 = pd.concat([pusht("slfm", 0.85, "cpu, 1000 epochs"), pusht("fm", 0.82, "cpu, 1000 epochs")])
+    tables = {"pusht_episodes": pd.concat([at_200, at_1000])}
+    best = claim("best_difference", 0.013, task="pusht", method="slfm", others=column)
+    rows = score(tables, [best]).set_index("setting")
+    # 1000 epochs: SL-FM above FM, but four methods of the column were never trained so long
+    assert rows.loc["PushT, recipe `cpu, 1000 epochs`"].verdict == (
+        "not measured: cpd, mm-fm, modal-coupling, z-field have no rows at this recipe, so the column cannot be read "
+        "at one recipe")
+    at200 = rows.loc["PushT, recipe `cpu, 200 epochs`"]
+    assert at200.verdict == "direction reversed (z-field above it)" and "against z-field" in at200.ours
+    # the pairwise claim reads its two methods at each recipe both have
+    pair = score(tables, [claim("pusht_coverage_difference", 0.013, method="slfm", other="fm")])
+    assert sorted(pair.setting) == ["PushT, recipe `cpu, 1000 epochs`", "PushT, recipe `cpu, 200 epochs`"]

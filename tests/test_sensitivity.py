@@ -43,21 +43,27 @@ def test_points_hold_every_value_with_its_contrast_against_the_base_fm(tmp_path)
     assert by.loc["0.1", "success"] == 0.9 and by.loc["0.25", "seeds"] == 1 and by.loc["0.5", "preset"] == "cpu"
     assert np.isclose(by.loc["0.1", "depth>=-0.15"], 0.4) and np.isclose(by.loc["0.5", "depth>=0.03"], 0.0)
     assert np.isnan(by.loc["0.1", "depth>=0.03"])  # no SL-FM rows at that depth for the varied setting
-    assert points.cost.isna().all()  # tables without a recorded deployment time
+    assert "cost" not in points.columns  # a deployment's wall time is its machine's, not the setting's
     text = sensitivity_section(eps, iv, tmp_path)
-    assert "| d3il | `model.sigma_min` | 0.5 (base) | 2 |" in text and "0.500 (one seed)" in text
+    assert "| d3il | `model.sigma_min` | 0.5 (base) | 2 |" in text and "(one seed)" in text
+    assert "Deploy s" not in text
     assert (tmp_path / "sensitivity.png").stat().st_size > 0
 
 
-def test_the_cost_column_is_each_seeds_deployment_time_scaled_to_480_rollouts(tmp_path):
-    """Euler steps are a deployment setting: their panel carries what 480 rollouts cost (20 episodes of a
-    seed that took 10 s and 12 s -> 240 s and 288 s per 480, mean 264 s)."""
-    base = episodes("cpu", 0.8).assign(deploy_s_per_episode=lambda d: np.where(d.seed == 0, 0.5, 0.6))
-    fast = episodes("cpu + model.n_steps=2", 0.5).assign(deploy_s_per_episode=0.1)
-    by = sensitivity_points(pd.concat([base, fast]), None).set_index("value")
-    assert np.isclose(by.loc["10", "cost"], 264.0) and np.isclose(by.loc["2", "cost"], 48.0)
-    text = sensitivity_section(pd.concat([base, fast]), None, tmp_path)
-    assert "| d3il | `model.n_steps` | 2 | 2 |" in text and text.splitlines()[-3].endswith("| 264 |")
+def test_rate_and_entropy_intervals_stay_within_zero_and_one():
+    """Two seeds that disagree: a t-interval over them would leave [0, 1]; the bootstrap over seeds and episodes
+    cannot, and a seed's entropy is recomputed on every resample."""
+    one_route = episodes("cpu", 1.0).assign(route="000")
+    spread = episodes("cpu + loss.alpha=0", 1.0)
+    spread.loc[spread.seed == 0, "route"] = "000"
+    spread.loc[spread.seed == 1, "route"] = ["000", "012", "123", "101"] * ((spread.seed == 1).sum() // 4)
+    points = sensitivity_points(pd.concat([one_route, spread]), None)
+    for metric in ("success", "entropy"):
+        assert (points[f"{metric}_lo"] >= 0).all() and (points[f"{metric}_hi"] <= 1).all()
+        assert (points[f"{metric}_lo"] <= points[metric] + 1e-12).all()
+        assert (points[metric] <= points[f"{metric}_hi"] + 1e-12).all()
+    varied = points.set_index("value").loc["0"]
+    assert varied.entropy_lo == 0.0 and varied.entropy_hi > 0.3  # a resample of seed 0 alone has one route
 
 
 def test_no_section_without_a_varied_setting(tmp_path):

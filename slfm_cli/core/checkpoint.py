@@ -38,7 +38,7 @@ from .config import RunConfig, from_dict
 from .data import Normalizer
 from .method_contract import Method
 from .methods import MethodError, build_policy, checked_method
-from .provenance import stamp
+from .provenance import machine, stamp
 from .tables import TableError, read_table_meta, write_table
 
 MODEL_FILE = "model.safetensors"
@@ -57,6 +57,35 @@ class CheckpointError(ValueError):
 
 class RunIdentityError(CheckpointError):
     """A run folder whose train state or log belongs to another run than its model."""
+
+
+def training_machines(ck: Checkpoint) -> list[dict]:
+    """The machines that trained a checkpoint's epochs: [{"machine", "first_epoch", "last_epoch", "recorded"}]. A
+    checkpoint saved before they were recorded names the machine of its last save for all its epochs
+    (`recorded` false: a run resumed elsewhere would have had other machines for some)."""
+    found = ck.meta.get("training_machines")
+    if isinstance(found, list) and found:
+        return found
+    return [{"machine": ck.meta.get("machine"), "first_epoch": 1, "last_epoch": int(ck.epoch), "recorded": False}]
+
+
+def add_training_machine(machines: list[dict], first_epoch: int, last_epoch: int) -> list[dict]:
+    """`machines` (the epochs trained before this run) with this machine for epochs first..last; one entry per
+    stretch of epochs on one machine."""
+    here = machine()
+    out = [dict(m) for m in machines if int(m["first_epoch"]) < first_epoch]
+    if out:
+        out[-1]["last_epoch"] = min(int(out[-1]["last_epoch"]), first_epoch - 1)
+    if out and out[-1]["machine"] == here and out[-1].get("recorded", True):
+        out[-1]["last_epoch"] = last_epoch
+    else:
+        out.append({"machine": here, "first_epoch": first_epoch, "last_epoch": last_epoch, "recorded": True})
+    return out
+
+
+def training_provenance(ck: Checkpoint) -> dict:
+    """What a table made from a checkpoint records of its training (beside its own `machine`, the deploying one)."""
+    return {"training_machines": training_machines(ck)}
 
 
 @dataclass

@@ -91,20 +91,21 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     with checkpoint.run_lock(out_dir):
         # the deployed weights: the policy itself, or a moving average of it (train.ema_decay > 0)
         average = copy.deepcopy(policy) if tc.ema_decay > 0 else None
+        machines: list[dict] = []
         if resume:
-            start_epoch, log_rows, run_id = _resume_state(cfg, out_dir, policy, optimizer, average)
+            start_epoch, log_rows, run_id, machines = _resume_state(cfg, out_dir, policy, optimizer, average)
         elif (out_dir / checkpoint.MODEL_FILE).exists():
             raise TrainingError(f"{out_dir} already holds a checkpoint; pass --resume to continue it or choose "
                                 f"another --out")
         else:
             start_epoch, log_rows, run_id = 0, [], checkpoint.new_run_id(cfg)
         return _train_epochs(cfg, policy, optimizer, obs, act, labels, obs_norm, act_norm, out_dir, device,
-                             start_epoch, log_rows, run_id, progress, average)
+                             start_epoch, log_rows, run_id, progress, average, machines)
 
 
 def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm, act_norm, out_dir: Path, device,
                   start_epoch: int, log_rows: list[dict], run_id: str, progress: bool,
-                  average: torch.nn.Module | None) -> TrainResult:
+                  average: torch.nn.Module | None, machines: list[dict]) -> TrainResult:
     tc = cfg.train
     n = len(obs)
     batch = min(tc.batch_size, n)
@@ -145,8 +146,9 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
                 policy.cpu()
                 deployed.cpu()
                 # weights, optimizer state and log are written as one unit (see checkpoint.save)
+                trained_on = checkpoint.add_training_machine(machines, start_epoch + 1, epoch + 1)
                 checkpoint.save(out_dir, deployed, cfg, obs_norm, act_norm, epoch + 1, optimizer,
-                                log=pd.DataFrame(log_rows), run_id=run_id,
+                                extra={"training_machines": trained_on}, log=pd.DataFrame(log_rows), run_id=run_id,
                                 trained_weights=None if average is None else policy.state_dict())
                 policy.to(device)
                 deployed.to(device)
@@ -154,10 +156,11 @@ def _train_epochs(cfg: RunConfig, policy, optimizer, obs, act, labels, obs_norm,
                        final=parts_mean, trained=max(tc.epochs - start_epoch, 0))
 
 
-def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer, average=None) -> tuple[int, list[dict], str]:
+def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer, average=None
+                  ) -> tuple[int, list[dict], str, list[dict]]:
     """Load the checkpoint in out_dir into policy and optimizer (and the moving average, when the run
     keeps one: the checkpoint's weights are then the average, the train state holds the policy's);
-    the epoch it ends, its log rows and its run identity.
+    the epoch it ends, its log rows, its run identity and the machines that trained its epochs.
 
     A folder without a checkpoint starts fresh (epoch 0, a new identity). A folder with weights
     but no usable train state, whose log does not cover the checkpoint's epochs, whose files
@@ -183,7 +186,7 @@ def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer, average=None
         if model.exists() or model.is_symlink():
             raise TrainingError(f"--resume: {out_dir} holds {checkpoint.MODEL_FILE} but no "
                                 f"{checkpoint.TRAIN_STATE_FILE}, so the run cannot be continued; {fix}")
-        return 0, [], checkpoint.new_run_id(cfg)  # nothing to continue: a fresh run
+        return 0, [], checkpoint.new_run_id(cfg), []  # nothing to continue: a fresh run
     if not model.exists():
         raise TrainingError(f"--resume: {out_dir} holds {state_file.name} but no {checkpoint.MODEL_FILE}; "
                             f"delete {state_file} to train this run from scratch")
@@ -233,7 +236,8 @@ def _resume_state(cfg: RunConfig, out_dir: Path, policy, optimizer, average=None
         if epochs != list(range(1, start_epoch + 1)):
             raise TrainingError(f"--resume: {log_file} does not hold the log of epochs 1-{start_epoch} of the "
                                 f"checkpoint (its write was interrupted), so the log cannot be continued; {fix}")
-    return start_epoch, log_rows, ck.meta.get("run_id") or checkpoint.new_run_id(cfg)
+    return (start_epoch, log_rows, ck.meta.get("run_id") or checkpoint.new_run_id(cfg),
+            checkpoint.training_machines(ck))
 
 
 def _progress(enabled: bool):

@@ -376,11 +376,35 @@ def _provenance_labels(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
     """The pinned packages' versions and the machine a table was made with, so the report can name the rows
     that pool tables made apart."""
     versions = meta.get("versions") if isinstance(meta.get("versions"), dict) else {}
-    machine = meta.get("machine") if isinstance(meta.get("machine"), dict) else {}
     made_with = ", ".join(f"{name} {versions[name]}" for name in PINNED if name in versions) or "unrecorded"
-    where = (f"{machine.get('cpu', '?')} ({machine.get('torch_cpu_capability', '?')})" if machine
-             else "unrecorded machine")
-    return df.assign(made_with=made_with, machine=where)
+    where, training = machine_label(meta.get("machine")), trained_on(meta)
+    # the CPU kind a comparison of trained policies reads: the training machine where recorded (tables made before
+    # checkpoints recorded it were deployed where they were trained, as every sweep job does)
+    kind = where if training == "unrecorded" else training
+    return df.assign(made_with=made_with, machine=where, trained_on=training, cpu_kind=kind)
+
+
+def machine_label(machine) -> str:
+    """'AMD EPYC (AVX2)': a machine as the stamp records it."""
+    if not isinstance(machine, dict) or not machine:
+        return "unrecorded machine"
+    return f"{machine.get('cpu', '?')} ({machine.get('torch_cpu_capability', '?')})"
+
+
+def trained_on(meta: dict) -> str:
+    """The machines that trained the checkpoint a table was made from, in epoch order ('unrecorded' for tables made
+    before checkpoints recorded them)."""
+    found = meta.get("training_machines")
+    if not isinstance(found, list) or not found:
+        return "unrecorded"
+    labels = []
+    for entry in found:
+        label = machine_label(entry.get("machine") if isinstance(entry, dict) else None)
+        if isinstance(entry, dict) and not entry.get("recorded", True):
+            label += " (its last save)"
+        if label not in labels:
+            labels.append(label)
+    return " + ".join(labels)
 
 
 def _recipe_parts(config: dict, task_defaults: dict) -> tuple[str, int]:

@@ -66,6 +66,29 @@ def _rank(item):
             KIND_ORDER.index(kind) if kind in KIND_ORDER else 9)
 
 
+def digit_in_question(depth: float) -> int | None:
+    """The route level (0-based) a depth rule decides before: the first level whose band starts beyond y = depth
+    (L1 for y < -0.13, L2 for y < 0.05, L3 beyond); None for the band rule (NaN depth)."""
+    from tasks.avoiding import BAND_HALF_WIDTH, L1_Y, L2_Y
+
+    if depth is None or np.isnan(depth):
+        return None
+    for level, y in enumerate((L1_Y, L2_Y)):
+        if depth < y - BAND_HALF_WIDTH:
+            return level
+    return 2
+
+
+def open_at(g: pd.DataFrame, level: int) -> pd.DataFrame:
+    """The pairs of the decision states whose route digit at `level` was still open at the decision."""
+    return g[g.route_at_decision.str[level] == "-"]
+
+
+def decision_label(depth: float) -> str:
+    """'decision at y >= -0.15': a depth rule in words, naming the depth rather than the level it precedes."""
+    return f"decision at y >= {depth:g}"
+
+
 def _open_shares(g: pd.DataFrame) -> np.ndarray | None:
     """Share of decision states whose L1, L2, L3 digit was still open; None when not recorded."""
     states = g.drop_duplicates("cluster")
@@ -309,27 +332,43 @@ def _contrasts(g: pd.DataFrame, where: str) -> list[str]:
     rows = []
     contrasts = (("fm", "noise_resample", "SL-FM handle − FM noise resampling"),
                  ("slfm", "same_handle_new_noise", "SL-FM handle − SL-FM within-handle noise"))
-    mine = g[(g.method == "slfm") & (g.intervention == "change_handle")]
+    mine_all = g[(g.method == "slfm") & (g.intervention == "change_handle")]
+    depth = g.decision_depth.iloc[0] if len(g) else np.nan
+    level = digit_in_question(float(depth))
     for other_method, other_kind, label in contrasts:
-        other = g[(g.method == other_method) & (g.intervention == other_kind)]
-        if mine.empty or other.empty:
+        other_all = g[(g.method == other_method) & (g.intervention == other_kind)]
+        if mine_all.empty or other_all.empty:
             continue
-        states = f"{decision_states(mine)} / {decision_states(other)}"
-        why = comparability(mine, other)
-        if why is not None:
-            rows.append(f"| {label} | {states} | not comparable: {why} | not comparable |")
-            continue
-        cells = []
-        for metric in ("route_changed", "both_success_route_change"):
-            a, b = reps(mine, "slfm", "change_handle", metric), reps(other, other_method, other_kind, metric)
-            cells.append(_contrast_cell(a[0], a[1], b[0], b[1]))
-        rows.append(f"| {label} | {states} | {cells[0]} | {cells[1]} |")
+        subsets = [("all states", mine_all, other_all)]
+        if level is not None and "route_at_decision" in g and not g.route_at_decision.isna().any():
+            subsets.append((f"L{level + 1} digit open", open_at(mine_all, level), open_at(other_all, level)))
+        for subset, mine, other in subsets:
+            n = " / ".join(str(x.cluster.nunique()) for x in (mine, other))
+            name = f"{label} ({subset}: {n} states)" if level is not None else label
+            if mine.empty or other.empty:
+                rows.append(f"| {name} | — | no open state on a side | — |")
+                continue
+            states = f"{decision_states(mine)} / {decision_states(other)}"
+            why = comparability(mine, other)
+            if why is not None:
+                rows.append(f"| {name} | {states} | not comparable: {why} | not comparable |")
+                continue
+            cells = []
+            for metric in ("route_changed", "both_success_route_change"):
+                key = f"{subset}/slfm" if subset != "all states" else "slfm"
+                a = reps(mine, key, "change_handle", metric)
+                b = reps(other, f"{subset}/{other_method}" if subset != "all states" else other_method, other_kind,
+                         metric)
+                cells.append(_contrast_cell(a[0], a[1], b[0], b[1]))
+            rows.append(f"| {name} | {states} | {cells[0]} | {cells[1]} |")
     if not rows:
         return []
+    open_text = ("" if level is None else f" A depth rule's contrasts are also read on the decision states whose "
+                 f"L{level + 1} digit (the level the rule decides before) was still open.")
     return [f"Contrasts are drawn only between decision states of the same rule definition whose median decision "
             f"steps lie within {DECISION_STEP_TOLERANCE} steps and whose open shares lie within "
-            f"{OPEN_SHARE_TOLERANCE:g} at every level; otherwise the row says why they are not comparable.", "",
-            "| Contrast | Decision states (handle / other side) | Route changed | Both-succ. route chg. |",
+            f"{OPEN_SHARE_TOLERANCE:g} at every level; otherwise the row says why they are not comparable.{open_text}",
+            "", "| Contrast | Decision states (handle / other side) | Route changed | Both-succ. route chg. |",
             "|---|---|---|---|", *rows, ""]
 
 

@@ -7,31 +7,41 @@ import pandas as pd
 
 from ..core.methods import label as method_label
 from .common import GROUP
-from .control import FORM
+from .control import RUN_KIND
 
 # The key of a report row per kind of table (beside GROUP and the method): the rows it pools over seeds.
 ROW_KEYS = {
-    "avoiding_episodes": [], "avoiding_interventions": ["window"], "avoiding_control": FORM,
+    "avoiding_episodes": [], "avoiding_interventions": ["window"], "avoiding_control": RUN_KIND,
     "avoiding_sources": [], "pusht_episodes": ["recipe"], "pusht_interventions": ["recipe"],
     "crossing_samples": [],
 }
 
 
+def _where(machine: str, trained_on: str) -> str:
+    """'AMD EPYC (AVX2)', or 'deployed on X, trained on Y' where the checkpoint records another training machine."""
+    if trained_on in ("unrecorded", machine):
+        return machine
+    return f"deployed on {machine}, trained on {trained_on}"
+
+
 def mixed_rows(tables: dict[str, pd.DataFrame]) -> list[dict]:
-    """One entry per report row whose seeds' tables differ in `made_with` or `machine`."""
+    """One entry per report row whose seeds' tables differ in `made_with`, `machine` or `trained_on`."""
     found = []
     for kind, extra in ROW_KEYS.items():
         df = tables.get(kind)
         if df is None or "made_with" not in df.columns:
             continue
+        if "trained_on" not in df.columns:
+            df = df.assign(trained_on="unrecorded")
+        df = df.assign(where=[_where(m, t) for m, t in zip(df.machine, df.trained_on, strict=True)])
         keys = [k for k in (*(GROUP if kind.startswith("avoiding_") else []), *extra, "method") if k in df.columns]
         for values, g in df.groupby(keys, sort=True, dropna=False):
-            per_seed = g.drop_duplicates(["seed", "made_with", "machine"])
-            if per_seed.made_with.nunique() < 2 and per_seed.machine.nunique() < 2:
+            per_seed = g.drop_duplicates(["seed", "made_with", "where"])
+            if per_seed.made_with.nunique() < 2 and per_seed["where"].nunique() < 2:
                 continue
             found.append({"kind": kind, "row": dict(zip(keys, values if isinstance(values, tuple) else (values,),
                                                         strict=True)),
-                          "made": per_seed.groupby(["made_with", "machine"]).seed.apply(sorted).to_dict()})
+                          "made": per_seed.groupby(["made_with", "where"]).seed.apply(sorted).to_dict()})
     return found
 
 
@@ -41,8 +51,9 @@ def provenance_section(tables: dict[str, pd.DataFrame]) -> str:
         return ""
     lines = ["## Provenance of pooled rows", "",
              "Rows of the tables above whose seeds come from tables made with other versions of the pinned "
-             "packages (torch, mujoco, dm-control, gym-pusht, pymunk) or on another kind of CPU (a run repeats "
-             "bit for bit on one kind only). Their numbers pool instances of one recipe made apart.", "",
+             "packages (torch, mujoco, dm-control, gym-pusht, pymunk) or on another kind of CPU (other kernels can "
+             "give other weights; where a checkpoint records another training machine than the one that deployed "
+             "it, both are named). Their numbers pool instances of one recipe made apart.", "",
              "| Table | Row | Seeds: versions, machine |", "|---|---|---|"]
     for r in rows:
         row = dict(r["row"])

@@ -5,8 +5,11 @@ The claims are data (`claims.toml` beside this file, one entry each); a claim na
 the measure reads the stored tables at every setting the claim can be measured at (D3IL Avoiding at
 the presets `paper` and `cpu`, the point mass only where D3IL has no rows; PushT per base recipe).
 Verdicts:
-- a value claim: *reproduced* when the paper's number lies in our 95% interval, else *higher* or
-  *lower*; with one seed and a per-seed statistic there is no interval and the verdict says so;
+- a value claim: *reproduced* when our whole 95% interval lies within the claim's equivalence margin of
+  the paper's number (DEFAULT_MARGIN, or the claim's `margin`), *consistent (underpowered)* when the
+  interval holds the paper's number but reaches beyond the margin (with the seeds that would decide it
+  at the observed spread), else *higher* or *lower*; with one seed and a per-seed statistic there is no
+  interval and the verdict says so;
 - a direction claim (the paper says A exceeds B): *reproduced* when the interval of our difference
   lies above 0, *direction reversed* when it lies below, *inconclusive* when it covers 0;
 - a qualitative claim (where the MI peaks): *reproduced* or *not reproduced*;
@@ -38,9 +41,10 @@ from .control import FORM, fit_streams_text
 
 CLAIMS_FILE = Path(__file__).with_name("claims.toml")
 AVOIDING_SETTINGS = (("d3il", "paper"), ("d3il", "cpu"))  # the point mass stands in only where these are empty
-# The paper's band rule, and the depth rule before level 1: the band holds the start, so there the band
-# rule decides at the reset state; the depth rule decides after a real prefix.
-PROTOCOL_RULES = ("band", "depth>=-0.15")
+# The paper's band rule, and the depth rules that decide after a real prefix (the band holds the start, so there
+# the band rule decides at the reset state): y >= -0.2, where the level-1 digit is still open in most states, and
+# y >= -0.15, where it is decided in most (each depth rule is also read on its open states alone).
+PROTOCOL_RULES = ("band", "depth>=-0.2", "depth>=-0.15")
 
 
 @dataclass(frozen=True)
@@ -122,13 +126,61 @@ def seed_interval(per_seed: np.ndarray) -> tuple[float, float] | None:
     return float(per_seed.mean() - half), float(per_seed.mean() + half)
 
 
-def value_verdict(paper: float, interval: tuple[float, float] | None, mean: float) -> str:
+# The equivalence margin of a value claim, per measure (absolute, in the measure's units): "reproduced" needs our
+# whole 95% interval within it of the paper's number. 0.05 on a rate or a normalised entropy in [0, 1]: one seed's
+# 480 rollouts alone put a 95% half-width of about 0.03 on a success rate near 0.85, so 0.05 is the tightest margin
+# a reproduction on a few seeds can meet, and half the +-0.10 a 3-seed t-interval of route entropy spans. The
+# future separation is in metres (about 0.2 m in the paper's table): 0.02 m, the same tenth of its scale.
+DEFAULT_MARGIN = 0.05
+METRIC_MARGINS = {"future_sep_m": 0.02}
+MAX_SEEDS_NEEDED = 1000
+
+
+def margin_of(claim: Claim) -> float:
+    if "margin" in claim.params:
+        return float(claim.params["margin"])
+    return METRIC_MARGINS.get(claim.params.get("metric", ""), DEFAULT_MARGIN)
+
+
+def seeds_needed(n: int, interval: tuple[float, float], mean: float, paper: float, margin: float,
+                 per_seed: np.ndarray | None = None) -> int | None:
+    """Seeds at which an interval of this spread would decide the claim: shrunk enough to lie within the margin
+    of the paper's number, or to exclude it, whichever needs fewer. A t-interval over seeds (`per_seed` given)
+    shrinks as t(n-1) s / sqrt(n); a bootstrap interval as 1 / sqrt(n). None when the spread is 0."""
+    from scipy.stats import t
+
+    gap = abs(mean - paper)
+    target = max(margin - gap, gap)
+    half = (interval[1] - interval[0]) / 2
+    if target <= 0 or half <= 0:
+        return None
+    if per_seed is None:
+        return min(math.ceil(n * (half / target) ** 2 - 1e-9), MAX_SEEDS_NEEDED)
+    spread = float(np.std(per_seed, ddof=1))
+    for m in range(max(n, 2), MAX_SEEDS_NEEDED):
+        if t.ppf(0.975, m - 1) * spread / math.sqrt(m) <= target:
+            return m
+    return MAX_SEEDS_NEEDED
+
+
+def value_verdict(paper: float, interval: tuple[float, float] | None, mean: float, margin: float = DEFAULT_MARGIN,
+                  n_seeds: int = 0, per_seed: np.ndarray | None = None) -> str:
+    """*reproduced*: our whole interval lies within `margin` of the paper's number; *consistent (underpowered)*:
+    it holds the paper's number but reaches beyond the margin (with the seeds that would decide it at this
+    spread); else *higher* / *lower*."""
     if interval is None:
         side = "higher" if mean > paper else "lower" if mean < paper else "equal"
         return f"{side} (no interval: one seed)"
     lo, hi = interval
-    if lo - 1e-12 <= paper <= hi + 1e-12:
+    eps = 1e-12
+    if paper - margin - eps <= lo and hi <= paper + margin + eps:
         return "reproduced"
+    if lo - eps <= paper <= hi + eps:
+        need = seeds_needed(n_seeds, interval, mean, paper, margin, per_seed)
+        decide = "" if need is None else (f": about {need} seeds would decide it at this spread" if need <
+                                          MAX_SEEDS_NEEDED else f": more than {MAX_SEEDS_NEEDED - 1} seeds at this "
+                                          "spread")
+        return f"consistent (underpowered, interval wider than the +-{margin:g} margin{decide})"
     return "higher" if lo > paper else "lower"
 
 
@@ -181,8 +233,8 @@ def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, 
     method, other = claim.params["method"], claim.params["other"]
     other_preset = claim.params.get("other_preset")
     if other_preset is None:
-        return [(label, rows[rows.method == method], rows[rows.method == other])
-                for label, rows in _avoiding_settings(df, [method, other])]
+        return _per_kind([(label, rows[rows.method == method], rows[rows.method == other])
+                          for label, rows in _avoiding_settings(df, [method, other])])
     base = _released_geometry(df)
     out = []
     for label, rows in _avoiding_settings(df, [method]):
@@ -191,6 +243,25 @@ def _two_sides(df: pd.DataFrame, claim: Claim) -> list[tuple[str, pd.DataFrame, 
         b = base[(base.backend == rows.backend.iloc[0]) & (base.preset == other_preset) & (base.method == other)]
         if not b.empty:
             out.append((f"{label}; `{other}` at preset `{other_preset}`", rows[rows.method == method], b))
+    return _per_kind(out)
+
+
+def _kinds(df: pd.DataFrame) -> list[str]:
+    return sorted(df.cpu_kind.unique()) if "cpu_kind" in df.columns else []
+
+
+def _per_kind(sides: list[tuple[str, pd.DataFrame, pd.DataFrame]]) -> list[tuple[str, pd.DataFrame, pd.DataFrame]]:
+    """Each (label, a, b) of a two-method contrast, then, where its seeds were trained on more than one CPU kind,
+    the same contrast on each kind both sides have seeds of (other kernels give other weights: a contrast within
+    one kind compares policies trained alike)."""
+    out = []
+    for label, a, b in sides:
+        out.append((label, a, b))
+        kinds = sorted(set(_kinds(a)) | set(_kinds(b)))
+        if len(kinds) < 2:
+            continue
+        for kind in sorted(set(_kinds(a)) & set(_kinds(b))):
+            out.append((f"{label}; trained on {kind} only", a[a.cpu_kind == kind], b[b.cpu_kind == kind]))
     return out
 
 
@@ -201,7 +272,8 @@ def _rate(claim: Claim, label: str, g: pd.DataFrame, metric: str, unit: str) -> 
                                    f"scorecard/{claim.id}/{label}")
     per_seed = g.groupby("seed")[metric].mean().to_numpy()
     mean = float(g[metric].mean())
-    return Measured(label, mean, _spread_text(per_seed, (lo, hi)), value_verdict(claim.paper, (lo, hi), mean))
+    return Measured(label, mean, _spread_text(per_seed, (lo, hi)),
+                    value_verdict(claim.paper, (lo, hi), mean, margin_of(claim), len(per_seed)))
 
 
 def _success(tables, claim: Claim) -> list[Measured]:
@@ -226,7 +298,8 @@ def _entropy(tables, claim: Claim) -> list[Measured]:
         values = stats.entropy.to_numpy(float)
         interval = seed_interval(values)
         out.append(Measured(label, values.mean(), _spread_text(values, interval),
-                            value_verdict(claim.paper, interval, values.mean())))
+                            value_verdict(claim.paper, interval, values.mean(), margin_of(claim), len(values),
+                                          values)))
     return out
 
 
@@ -239,12 +312,12 @@ def _difference(a: pd.DataFrame, b: pd.DataFrame, metric: str, unit: str, purpos
 
 
 def _sides(a: pd.DataFrame, b: pd.DataFrame) -> str:
-    """Seeds on each side of a difference, and the CPU kinds where the two sides' differ (other weights)."""
+    """Seeds on each side of a difference, and the CPU kinds that trained them where they are not one kind
+    (other kernels, other weights)."""
     text = f"{a.seed.nunique()} / {b.seed.nunique()} seeds"
-    if "machine" in a.columns and "machine" in b.columns:
-        kinds_a, kinds_b = sorted(a.machine.unique()), sorted(b.machine.unique())
-        if kinds_a != kinds_b:
-            text += f"; made on {' + '.join(kinds_a)} / {' + '.join(kinds_b)}"
+    kinds_a, kinds_b = _kinds(a), _kinds(b)
+    if kinds_a and kinds_b and (kinds_a != kinds_b or len(kinds_a) > 1):
+        text += f"; trained on {' + '.join(kinds_a)} / {' + '.join(kinds_b)}"
     return text
 
 
@@ -286,10 +359,53 @@ def _coverage(tables, claim: Claim) -> list[Measured]:
 def _coverage_difference(tables, claim: Claim) -> list[Measured]:
     method, other = claim.params["method"], claim.params["other"]
     out = []
-    for label, rows in _pusht_rows(tables, [method, other]):
-        a, b = rows[rows.method == method], rows[rows.method == other]
+    sides = [(label, rows[rows.method == method], rows[rows.method == other])
+             for label, rows in _pusht_rows(tables, [method, other])]
+    for label, a, b in _per_kind(sides):
         diff, interval = _difference(a, b, "max_coverage", "episode", f"scorecard/{claim.id}/{label}")
         out.append(_direction(claim, label, diff, interval, _sides(a, b)))
+    return out
+
+
+def _best_difference(tables, claim: Claim) -> list[Measured]:
+    """'The claim's method beats every other method of the paper's column': at each recipe (preset and training
+    length) the claim's method was run at, its difference to every other method, all read at that recipe.
+    *reproduced* when every difference's interval lies above 0, *direction reversed* when some lies below (that
+    method named), else *inconclusive*; a recipe some method lacks is *not measured*, naming it."""
+    p = claim.params
+    method, others = p["method"], list(p["others"])
+    if p["task"] == "pusht":
+        episodes, metric = tables.get("pusht_episodes"), "max_coverage"
+        groups = [] if episodes is None else _pusht_rows(tables, [method])
+    else:
+        episodes, metric = tables.get("avoiding_episodes"), "success"
+        groups = [] if episodes is None else _avoiding_settings(episodes, [method])
+    out = []
+    for label, rows in groups:
+        missing = [o for o in others if not (rows.method == o).any()]
+        if missing:
+            verb = "has" if len(missing) == 1 else "have"
+            out.append(Measured(label, None, "—", f"not measured: {', '.join(missing)} {verb} no rows at this recipe, "
+                                "so the column cannot be read at one recipe"))
+            continue
+        subsets = [(label, rows)]
+        kinds = _kinds(rows)
+        if len(kinds) > 1:  # the same comparison on each CPU kind that trained every method of the column
+            subsets += [(f"{label}; trained on {k} only", rows[rows.cpu_kind == k]) for k in kinds
+                        if all((rows[rows.cpu_kind == k].method == m).any() for m in [method, *others])]
+        for sub_label, rest in subsets:
+            mine = rest[rest.method == method]
+            diffs = {o: _difference(mine, rest[rest.method == o], metric, "episode",
+                                    f"scorecard/{claim.id}/{sub_label}/{o}") for o in others}
+            rival = max(others, key=lambda o: rest[rest.method == o][metric].mean())
+            diff, interval = diffs[rival]
+            below = [o for o, (_, (_, hi)) in diffs.items() if hi < 0]
+            verdict = ("reproduced" if all(lo > 0 for _, (lo, _) in diffs.values()) else
+                       f"direction reversed ({', '.join(below)} above it)" if below else
+                       "inconclusive (an interval covers 0)")
+            text = (f"{diff:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}] against {rival}, the best other "
+                    f"({rest[rest.method == rival][metric].mean():.3f}; {_sides(mine, rest[rest.method == rival])})")
+            out.append(Measured(sub_label, diff, text, verdict))
     return out
 
 
@@ -305,13 +421,38 @@ def _protocol_rules(tables) -> list[tuple[str, pd.DataFrame]]:
     return [(rule, df[(df.decision_rule == rule) & (df.window == 5)]) for rule in PROTOCOL_RULES]
 
 
-def _rule_label(label: str, rule: str, *sides: pd.DataFrame) -> str:
-    """The setting, the rule and where each side decided (median decision step over its matched states): one
-    median per method, as a median pooled over the setting's methods describes none of them."""
-    from .protocol import median_decision_step
+def _rule_label(label: str, rule: str, *sides: pd.DataFrame, states: str = "") -> str:
+    """The setting, the rule ('decision at y >= -0.15' for a depth rule), which of its states are read, and where
+    each side decided (median decision step over its matched states): one median per method, as a median pooled
+    over the setting's methods describes none of them."""
+    from .protocol import decision_label, median_decision_step
 
     steps = " / ".join(f"{median_decision_step(side):g}" for side in sides)
-    return f"{label}, rule `{rule}` (median decision step{'s' if len(sides) > 1 else ''} {steps})"
+    depth = sides[0].decision_depth.iloc[0] if "decision_depth" in sides[0] else np.nan
+    rule_text = f"rule `{rule}`" if np.isnan(depth) else decision_label(depth)
+    return (f"{label}, {rule_text}{', ' + states if states else ''} "
+            f"(median decision step{'s' if len(sides) > 1 else ''} {steps})")
+
+
+def _state_sets(*sides: pd.DataFrame) -> list[tuple[str, tuple[pd.DataFrame, ...]]]:
+    """(which states, the sides' pairs on them): a depth rule's contrast on all its states and on the states whose
+    digit of the level the rule decides before was still open (the protocol's own route_at_decision), with the
+    state counts; the band rule on all its states."""
+    from .protocol import digit_in_question, open_at
+
+    depth = sides[0].decision_depth.iloc[0] if "decision_depth" in sides[0] else np.nan
+    level = digit_in_question(float(depth))
+    if level is None or "route_at_decision" not in sides[0] or any(s.route_at_decision.isna().any() for s in sides):
+        return [("", sides)]
+    counts = lambda parts: " / ".join(str(part.drop_duplicates(["seed", "state_id"]).shape[0])  # noqa: E731
+                                      for part in parts)
+    opened = tuple(open_at(side, level) for side in sides)
+    out = [(f"all states ({counts(sides)})", sides)]
+    if all(len(o) for o in opened):
+        out.append((f"L{level + 1} digit open ({counts(opened)} states)", opened))
+    else:
+        out.append((f"L{level + 1} digit open (no open state on a side: {counts(opened)})", ()))
+    return out
 
 
 def _intervention(tables, claim: Claim) -> list[Measured]:
@@ -320,9 +461,17 @@ def _intervention(tables, claim: Claim) -> list[Measured]:
     for rule, at_rule in _protocol_rules(tables):
         for label, rows in _avoiding_settings(at_rule, [p["method"]]):
             mine = rows[rows.method == p["method"]]
-            g = mine[mine.intervention == p["intervention"]]
-            if not g.empty:
-                out.append(_rate(claim, _rule_label(label, rule, mine), g, p["metric"], "state_id"))
+            if mine.empty or mine[mine.intervention == p["intervention"]].empty:
+                continue
+            for states, parts in _state_sets(mine):
+                if not parts:
+                    out.append(Measured(_rule_label(label, rule, mine, states=states), None, "—",
+                                        "not measured: no decision state with the digit open"))
+                    continue
+                g = parts[0][parts[0].intervention == p["intervention"]]
+                if not g.empty:
+                    out.append(_rate(claim, _rule_label(label, rule, parts[0], states=states), g, p["metric"],
+                                     "state_id"))
     return out
 
 
@@ -332,17 +481,24 @@ def _intervention_difference(tables, claim: Claim) -> list[Measured]:
     p = claim.params
     out = []
     for rule, at_rule in _protocol_rules(tables):
-        for setting, a, b in _two_sides(at_rule, claim):
-            a, b = a[a.intervention == p["intervention"]], b[b.intervention == p["other_intervention"]]
-            if a.empty or b.empty:
+        for setting, a_all, b_all in _two_sides(at_rule, claim):
+            a_all = a_all[a_all.intervention == p["intervention"]]
+            b_all = b_all[b_all.intervention == p["other_intervention"]]
+            if a_all.empty or b_all.empty:
                 continue
-            label = _rule_label(setting, rule, a, b)
-            why = comparability(a, b)
-            if why is not None:
-                out.append(Measured(label, None, "—", f"not comparable: {why}"))
-                continue
-            diff, interval = _difference(a, b, p["metric"], "state_id", f"scorecard/{claim.id}/{label}")
-            out.append(_direction(claim, label, diff, interval, _sides(a, b)))
+            for states, parts in _state_sets(a_all, b_all):
+                if not parts:
+                    out.append(Measured(_rule_label(setting, rule, a_all, b_all, states=states), None, "—",
+                                        "not measured: no decision state with the digit open on a side"))
+                    continue
+                a, b = parts
+                label = _rule_label(setting, rule, a, b, states=states)
+                why = comparability(a, b)
+                if why is not None:
+                    out.append(Measured(label, None, "—", f"not comparable: {why}"))
+                    continue
+                diff, interval = _difference(a, b, p["metric"], "state_id", f"scorecard/{claim.id}/{label}")
+                out.append(_direction(claim, label, diff, interval, _sides(a, b)))
     return out
 
 
@@ -455,7 +611,8 @@ def _control_breadth(tables, claim: Claim) -> list[Measured]:
             lo, hi, _ = bootstrap_interval(values, seeds, units, f"scorecard/{claim.id}/{label}/{column}")
             per_seed = pd.Series(values).groupby(seeds).mean().to_numpy()
             out.append(Measured(f"{label} ({form})", values.mean(), _spread_text(per_seed, (lo, hi)),
-                                value_verdict(claim.paper, (lo, hi), values.mean())))
+                                value_verdict(claim.paper, (lo, hi), values.mean(), margin_of(claim),
+                                              len(per_seed))))
     return out
 
 
@@ -467,7 +624,8 @@ def _control_free(tables, claim: Claim) -> list[Measured]:
         lo, hi, _ = bootstrap_interval(g.free_success.to_numpy(float), g.seed.to_numpy(), targets,
                                        f"scorecard/{claim.id}/{label}")
         out.append(Measured(label, float(per_seed.mean()), _spread_text(per_seed, (lo, hi)),
-                            value_verdict(claim.paper, (lo, hi), float(g.free_success.mean()))))
+                            value_verdict(claim.paper, (lo, hi), float(g.free_success.mean()), margin_of(claim),
+                                          len(per_seed))))
     return out
 
 
@@ -539,7 +697,8 @@ def _crossing(tables, claim: Claim) -> list[Measured]:
         return []
     interval = seed_interval(per_seed)
     return [Measured("crossing diagnostic", float(per_seed.mean()), _spread_text(per_seed, interval),
-                     value_verdict(claim.paper, interval, float(per_seed.mean())))]
+                     value_verdict(claim.paper, interval, float(per_seed.mean()), margin_of(claim), len(per_seed),
+                                   per_seed))]
 
 
 def _crossing_difference(tables, claim: Claim) -> list[Measured]:
@@ -653,6 +812,7 @@ def _not_run(tables, claim: Claim) -> list[Measured]:
 MEASURES = {
     "avoiding_success": _success, "avoiding_entropy": _entropy, "avoiding_success_difference": _success_difference,
     "pusht_coverage": _coverage, "pusht_coverage_difference": _coverage_difference,
+    "best_difference": _best_difference,
     "intervention": _intervention, "intervention_difference": _intervention_difference,
     "mi_peak_before_level": _mi_before_level, "mi_peak_later": _mi_later, "mi_peak_weaker": _mi_weaker,
     "control_breadth": _control_breadth, "control_free": _control_free,
@@ -662,7 +822,8 @@ MEASURES = {
     "not_run": _not_run,
 }
 DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
-                      "crossing_difference", "sensitivity_difference", "control_interface_difference"}
+                      "crossing_difference", "sensitivity_difference", "control_interface_difference",
+                      "best_difference"}
 OTHER_PRESET_MEASURES = {"avoiding_success_difference", "intervention_difference"}
 # Why a measure found nothing, where every claim it scores fails for the same reason (a claim's own wins).
 UNMEASURED_REASONS = dict.fromkeys(("sensitivity_difference", "sensitivity_viable"),
@@ -722,8 +883,11 @@ def scorecard_section(tables: dict[str, pd.DataFrame], out: Path) -> str:
         return ""
     intro = ["Each claim of the paper the harness measures, the paper's number beside ours (mean ± s.d. over seeds, "
              "95% interval in brackets: two-level bootstrap for rates, t over seeds for route entropy and the "
-             "crossing metrics) and the verdict the numbers give (reproduced: the paper's number lies in our "
-             "interval; higher / lower; for a direction claim reproduced / direction reversed / inconclusive). "
+             "crossing metrics) and the verdict the numbers give (a value: reproduced when our whole interval lies "
+             f"within the equivalence margin of the paper's number, +-{DEFAULT_MARGIN:g} for rates and entropy and "
+             f"+-{METRIC_MARGINS['future_sep_m']:g} m for the future separation; consistent (underpowered) when it "
+             "holds the paper's number but is wider than the margin; else higher / lower; a direction claim: "
+             "reproduced / direction reversed / inconclusive). "
              f"Measured here: {len(measured)} rows ({_counts(measured)}); "
              f"{rows[is_paper & not_measured].claim.nunique()} claims not measured "
              "(listed with their reasons in `reproduction.md`)."]

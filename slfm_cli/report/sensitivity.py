@@ -1,6 +1,12 @@
 """Sensitivity of SL-FM to one setting at a time (the paper's dense Avoiding sweeps): per varied key, free
-success, route entropy and the causal contrast (SL-FM handle minus FM noise resampling, route changed, before
-level 1 and before level 2) against the value, the base preset's value included.
+success, route entropy and the causal contrast (SL-FM handle minus FM noise resampling, route changed, at
+the decision depths y >= -0.15 and y >= 0.03) against the value, the base preset's value included.
+
+Success and route entropy carry intervals that stay in [0, 1]: a two-level bootstrap over seeds and then
+episodes within a seed (the entropy recomputed on every resample). The figure marks each point's seed count
+where it has fewer seeds than its base. Deployment wall time is not a property of a setting (it is of the
+machine and its load), so the section does not show it; BENCHMARKS.md measures the sampler-step cost on one
+machine.
 
 A setting is a preset label that changes exactly one key of its base preset ("cpu + model.sigma_min=0.1", as
 `slfm sweep --vary` makes them); FM is trained with the base preset only, so every value of a key is
@@ -15,11 +21,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from ..core import rng
 from ..core.methods import label as method_label
-from .common import save_figure, two_level_bootstrap
+from .common import N_BOOTSTRAP, save_figure, two_level_bootstrap
 
-DEPTHS = ("depth>=-0.15", "depth>=0.03")  # before level 1, before level 2
-ROLLOUTS = 480  # the cost column's deployment size (the paper's 480-rollout evaluation)
+DEPTHS = ("depth>=-0.15", "depth>=0.03")  # decision depths before the level-1 and level-2 bands
 
 
 def single_change(preset: str) -> tuple[str, str, str] | None:
@@ -65,15 +71,45 @@ def one_change_points(presets) -> dict[tuple[str, str], list[tuple[str, str]]]:
     return dict(sorted(out.items()))
 
 
-def _seed_mean(values: np.ndarray) -> tuple[float, float, float]:
-    """Mean over seeds with a 95% t-interval (the mean itself twice with one seed)."""
-    from scipy.stats import t
+def _bootstrap_rates(g: pd.DataFrame, where: str, n_boot: int = N_BOOTSTRAP) -> dict[str, tuple[float, float, float]]:
+    """{'success', 'entropy': (mean over seeds, lo, hi)}: 95% intervals of a two-level bootstrap (seeds drawn with
+    replacement, then episodes within each drawn seed), the route entropy recomputed on each resample, so both
+    intervals stay in [0, 1]."""
+    from tasks.avoiding import N_ROUTES, route_entropy
 
-    m = float(values.mean())
-    if len(values) < 2:
-        return m, m, m
-    half = t.ppf(0.975, len(values) - 1) * values.std(ddof=1) / math.sqrt(len(values))
-    return m, m - half, m + half
+    seeds = sorted(g.seed.unique())
+    per_seed = {s: g[g.seed == s] for s in seeds}
+    means = {"success": float(np.mean([per_seed[s].success.mean() for s in seeds])),
+             "entropy": float(np.mean([route_entropy(per_seed[s].route.tolist(), per_seed[s].success.tolist())
+                                       for s in seeds]))}
+    pick = np.minimum((rng.uniform(0, np.arange(n_boot), 0, f"report/sensitivity/{where}/seeds", len(seeds))
+                       * len(seeds)).astype(np.int64), len(seeds) - 1)
+    success, entropy = np.zeros(n_boot), np.zeros(n_boot)
+    for slot in range(len(seeds)):
+        for j, s in enumerate(seeds):
+            chosen = np.flatnonzero(pick[:, slot] == j)
+            if not len(chosen):
+                continue
+            rows = per_seed[s]
+            codes = pd.factorize(rows.route)[0]
+            ok = rows.success.to_numpy(bool)
+            n = len(rows)
+            u = rng.uniform(0, chosen, slot + 1, f"report/sensitivity/{where}/episodes", n)
+            idx = np.minimum((u * n).astype(np.int64), n - 1)
+            hit = ok[idx]
+            success[chosen] += hit.mean(1)
+            counts = np.zeros((len(chosen), codes.max() + 1))
+            np.add.at(counts, (np.repeat(np.arange(len(chosen)), n)[hit.reshape(-1)], codes[idx][hit]), 1.0)
+            total = counts.sum(1, keepdims=True)
+            share = np.divide(counts, total, out=np.zeros_like(counts), where=total > 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                h = -np.nansum(np.where(share > 0, share * np.log(share), 0.0), axis=1) / math.log(N_ROUTES)
+            entropy[chosen] += h
+    out = {}
+    for name, reps in (("success", success), ("entropy", entropy)):
+        lo, hi = np.percentile(reps / len(seeds), [2.5, 97.5])
+        out[name] = (means[name], float(lo), float(hi))
+    return out
 
 
 def _contrast(pairs: pd.DataFrame, preset: str, base: str, rule: str, where: str):
@@ -95,31 +131,22 @@ def _contrast(pairs: pd.DataFrame, preset: str, base: str, rule: str, where: str
 def sensitivity_points(episodes: pd.DataFrame, pairs: pd.DataFrame | None) -> pd.DataFrame:
     """One row per (backend, base, key, value) of SL-FM: seeds, success and entropy (mean, 95% interval over
     seeds) and the contrast before each level (difference, 95% bootstrap interval)."""
-    from .avoiding import per_seed
     from .protocol import prepare
 
     mine = episodes[episodes.method == "slfm"]
-    stats = per_seed(mine)
-    if stats.empty:
+    if mine.empty:
         return pd.DataFrame()
-    if "deploy_s_per_episode" in mine.columns:  # each seed's deployment wall time, scaled to 480 rollouts
-        cost = (mine.groupby(["backend", "preset", "seed"]).deploy_s_per_episode.mean() * ROLLOUTS).rename("cost")
-        stats = stats.join(cost, on=["backend", "preset", "seed"])
-    else:
-        stats["cost"] = np.nan
     prepared = prepare(pairs) if pairs is not None else None
     rows = []
-    for (base, key), values in one_change_points(stats.preset.unique()).items():
-        if not (stats.preset == base).any():  # a key's points are shown beside their base only
+    for (base, key), values in one_change_points(mine.preset.unique()).items():
+        if not (mine.preset == base).any():  # a key's points are shown beside their base only
             continue
         for value, preset in values:
-            for backend, g in stats[stats.preset == preset].groupby("backend"):
+            for backend, g in mine[mine.preset == preset].groupby("backend"):
                 row = {"backend": backend, "base": base, "key": key, "value": value, "preset": preset,
                        "seeds": g.seed.nunique()}
-                for metric in ("success", "entropy"):
-                    row[metric], row[f"{metric}_lo"], row[f"{metric}_hi"] = _seed_mean(g[metric].to_numpy(float))
-                known = g.cost.dropna().to_numpy(float)
-                row["cost"] = float(known.mean()) if len(known) else np.nan
+                for metric, (mean, lo, hi) in _bootstrap_rates(g, f"{backend}/{preset}").items():
+                    row[metric], row[f"{metric}_lo"], row[f"{metric}_hi"] = mean, lo, hi
                 for rule in DEPTHS:
                     c = None if prepared is None else _contrast(prepared[prepared.backend == backend], preset, base,
                                                                 rule, f"sensitivity/{backend}/{preset}/{rule}")
@@ -132,9 +159,8 @@ def _cell(row, metric: str) -> str:
     if math.isnan(row[metric]):
         return "—"
     sign = "+" if metric.startswith("depth") else ""
-    if not sign and row["seeds"] < 2:
-        return f"{row[metric]:.3f} (one seed)"
-    return f"{row[metric]:{sign}.3f} [{row[f'{metric}_lo']:{sign}.3f}, {row[f'{metric}_hi']:{sign}.3f}]"
+    one = "" if sign or row["seeds"] >= 2 else " (one seed)"
+    return f"{row[metric]:{sign}.3f} [{row[f'{metric}_lo']:{sign}.3f}, {row[f'{metric}_hi']:{sign}.3f}]{one}"
 
 
 def sensitivity_section(episodes: pd.DataFrame, pairs: pd.DataFrame | None, out: Path) -> str:
@@ -145,52 +171,66 @@ def sensitivity_section(episodes: pd.DataFrame, pairs: pd.DataFrame | None, out:
     sensitivity_figure(points, figure)
     lines = [f"## Sensitivity of {method_label('slfm')} to one setting at a time", "",
              "Per varied key (every other value at its base preset), free-deployment success and route entropy "
-             "(mean over seeds, 95% t-interval) and the causal contrast: SL-FM handle − FM noise resampling "
-             "(FM of the base preset), route changed before level 1 and before level 2 (two-level bootstrap 95% "
-             "interval; — where a side is missing or its decision states are not comparable). The paper: moderate "
-             "floors help, K = 4-10 viable, very large K less reliable, unstable lift scales and excessive Euler "
-             "steps hurt. Deploy s / 480: the free deployment's wall time as each table recorded it (its machine "
-             "and load; mean over seeds), scaled to 480 rollouts — the cost side of `model.n_steps`.", "",
-             "| Backend | Key | Value | Seeds | Success | Route entropy | Handle − FM noise, before L1 "
-             "| Handle − FM noise, before L2 | Deploy s / 480 |", "|---|---|---|---|---|---|---|---|---|"]
+             "(mean over seeds, 95% two-level bootstrap interval over seeds and episodes, which stays in [0, 1]) "
+             "and the causal contrast: SL-FM handle − FM noise resampling (FM of the base preset), route changed at "
+             "the decision depths y >= -0.15 and y >= 0.03 (two-level bootstrap 95% interval; — where a side is "
+             "missing or its decision states are not comparable). The paper: moderate floors help, K = 4-10 "
+             "viable, very large K less reliable, unstable lift scales and excessive Euler steps hurt. The cost of "
+             "`model.n_steps` is measured on one machine in BENCHMARKS.md, not here: a deployment's wall time is "
+             "its machine's and load's.", "",
+             "| Backend | Key | Value | Seeds | Success | Route entropy | Handle − FM noise, decision at y >= -0.15 "
+             "| Handle − FM noise, decision at y >= 0.03 |", "|---|---|---|---|---|---|---|---|"]
     for _, row in points.iterrows():
         mark = " (base)" if row.preset == row.base else ""
-        cost = "—" if math.isnan(row.cost) else f"{row.cost:.0f}"
         lines.append(f"| {row.backend} | `{row.key}` | {row.value}{mark} | {row.seeds} | {_cell(row, 'success')} | "
-                     f"{_cell(row, 'entropy')} | {_cell(row, DEPTHS[0])} | {_cell(row, DEPTHS[1])} | {cost} |")
+                     f"{_cell(row, 'entropy')} | {_cell(row, DEPTHS[0])} | {_cell(row, DEPTHS[1])} |")
     lines += ["", f"![sensitivity]({figure.name})"]
     return "\n".join(lines)
 
 
 def sensitivity_figure(points: pd.DataFrame, target: Path) -> None:
     """Columns = varied keys; rows = success, route entropy, the contrast at both depths (value on a category
-    axis in numeric order, the base value marked)."""
+    axis in numeric order, the base value marked); a point with fewer seeds than its base is hollow and labelled
+    with its seed count."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     keys = list(dict.fromkeys(points.key))
-    fig, axes = plt.subplots(4, len(keys), figsize=(3.2 * len(keys), 9.5), squeeze=False)
+    fig, axes = plt.subplots(3, len(keys), figsize=(3.2 * len(keys), 7.4), squeeze=False)
     for c, key in enumerate(keys):
         g = points[points.key == key]
-        for backend, b in g.groupby("backend"):
+        for _backend, b in g.groupby("backend"):
             x = np.arange(len(b))
-            for r, (metric, ylabel) in enumerate((("success", "success"), ("entropy", "route entropy"))):
-                axes[r, c].errorbar(x, b[metric], yerr=[b[metric] - b[f"{metric}_lo"], b[f"{metric}_hi"] - b[metric]],
-                                    marker="o", capsize=3, label=backend)
-                axes[r, c].set_ylabel(ylabel if c == 0 else "")
-            for rule, colour in zip(DEPTHS, ("tab:blue", "tab:orange"), strict=True):
-                axes[2, c].errorbar(x, b[rule], yerr=[b[rule] - b[f"{rule}_lo"], b[f"{rule}_hi"] - b[rule]],
-                                    marker="o", capsize=3, color=colour, label=rule.replace("depth", "y"))
-            axes[3, c].plot(x, b.cost, marker="o")
+            base_seeds = int(b[b.preset == b.base].seeds.max()) if (b.preset == b.base).any() else int(b.seeds.max())
+            fewer = b.seeds.to_numpy() < base_seeds
+            series = [(0, "success", None), (1, "entropy", None)] + [(2, rule, colour) for rule, colour in
+                                                                     zip(DEPTHS, ("tab:blue", "tab:orange"),
+                                                                         strict=True)]
+            for r, metric, colour in series:
+                ax = axes[r, c]
+                y, lo, hi = (b[m].to_numpy(float) for m in (metric, f"{metric}_lo", f"{metric}_hi"))
+                # a plug-in entropy only loses entropy under resampling, so a point can sit at its interval's top
+                yerr = [np.clip(y - lo, 0, None), np.clip(hi - y, 0, None)]
+                line = ax.errorbar(x, y, yerr=yerr, capsize=3, color=colour, fmt="-",
+                                   label=metric.replace("depth>=", "y >= ") if r == 2 else None)
+                tint = line[0].get_color()
+                ax.scatter(x[~fewer], y[~fewer], color=tint, zorder=3, s=18)
+                ax.scatter(x[fewer], y[fewer], facecolors="white", edgecolors=tint, zorder=3, s=18)
+                for i in np.flatnonzero(fewer & ~np.isnan(y)):
+                    ax.annotate(f"n={int(b.seeds.iloc[i])}", (x[i], y[i]), textcoords="offset points",
+                                xytext=(4, 4), fontsize=6)
             for ax in axes[:, c]:
                 ax.set_xticks(x, [f"{v}*" if p == base else v for v, p, base in zip(b.value, b.preset, b.base,
                                                                                    strict=True)])
         axes[0, c].set_title(key, fontsize=9)
+        axes[0, c].set_ylim(-0.02, 1.02)
+        axes[1, c].set_ylim(-0.02, 1.02)
         axes[2, c].axhline(0, color="0.6", lw=0.8)
-        axes[3, c].set_xlabel("value (* base)")
+        axes[2, c].set_xlabel("value (* base; hollow: fewer seeds than the base)")
+    axes[0, 0].set_ylabel("success")
+    axes[1, 0].set_ylabel("route entropy")
     axes[2, 0].set_ylabel("handle − FM noise\n(route changed)")
-    axes[3, 0].set_ylabel(f"deploy s / {ROLLOUTS} rollouts")
     axes[2, 0].legend(fontsize=7)
     save_figure(fig, target)
