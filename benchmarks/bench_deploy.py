@@ -18,9 +18,10 @@ import time
 
 import numpy as np
 
-from protocols.deploy import deploy_avoiding
+from protocols.deploy import deploy
 from slfm_cli.core import checkpoint
 from tasks.avoiding import AvoidingEnv, evaluation_backend, make_physics
+from tasks.avoiding_task import AvoidingTask
 
 
 def physics_alone(steps, backend: str, radius: float) -> tuple[float, int]:
@@ -58,7 +59,8 @@ def main() -> None:
     timings, physics_times = [], []
     for _ in range(args.repeats):
         physics = make_physics(backend, radius, nthread=2)
-        episodes, steps, timing = deploy_avoiding(ck, args.seed, args.episodes, physics, progress=False)
+        task = AvoidingTask()
+        episodes, steps, timing = deploy(ck, task, task.on_physics(physics), args.seed, args.episodes, progress=False)
         timing.update(ik_s=getattr(physics, "ik_s", 0.0), mujoco_s=getattr(physics, "mujoco_s", 0.0))
         physics.close()
         physics_s, physics_steps = physics_alone(steps, backend, radius)
@@ -77,9 +79,9 @@ def main() -> None:
 
     result = {
         "backend": backend, "episodes": args.episodes, "repeats": args.repeats,
-        "control_steps": timing["control_steps"], "success": float(episodes.success.mean()),
+        "control_steps": timing["env_steps"], "success": float(episodes.success.mean()),
         "batched_ik_s": median("ik_s"), "batched_mujoco_s": median("mujoco_s"),
-        "batched_ms_per_episode_step": median("total_s") / timing["control_steps"] * 1e3,
+        "batched_ms_per_episode_step": median("total_s") / timing["env_steps"] * 1e3,
         "policy_calls": timing["policy_calls"], "batched_total_s": median("total_s"),
         "batched_policy_s": median("policy_s"), "batched_env_s": median("env_s"),
         "batched_other_s": median("other_s"), "physics_alone_s": float(np.median(physics_times)),

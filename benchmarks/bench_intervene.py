@@ -14,10 +14,11 @@ import json
 import tempfile
 from pathlib import Path
 
-from protocols.deploy import deploy_avoiding
-from protocols.intervene import InterveneConfig, intervene, parse_depths, parse_pairs
+from protocols.deploy import deploy
+from protocols.intervene import InterveneConfig, intervene, parse_pairs
 from slfm_cli.core import checkpoint
 from tasks.avoiding import evaluation_backend, make_physics
+from tasks.avoiding_task import AvoidingTask
 
 
 def main() -> None:
@@ -33,17 +34,20 @@ def main() -> None:
     args = parser.parse_args()
     ck = checkpoint.load(args.checkpoint, expect_task="avoiding")
     physics = make_physics(*evaluation_backend(ck.cfg.env.backend, ck.cfg.env.l3_radius), nthread=2)
-    _, _, free = deploy_avoiding(ck, args.seed, args.episodes, physics, progress=False, keep_trajectories=False)
+    task = AvoidingTask()
+    evaluation = task.on_physics(physics)
+    _, _, free = deploy(ck, task, evaluation, args.seed, args.episodes, progress=False, keep_trajectories=False)
+    protocol = task.protocol({"decision": args.decision, "depths": args.depths or None})
     cfg = InterveneConfig(pairs=parse_pairs("all", ck.cfg.model.n_handles), window=5, n_states=args.states,
-                          seed=args.seed, decision=args.decision, depths=parse_depths(args.depths, args.decision),
-                          entropy_threshold=args.entropy_threshold, chunk=args.chunk)
+                          seed=args.seed, entropy_threshold=args.entropy_threshold, chunk=args.chunk,
+                          task_options=protocol.options)
     with tempfile.TemporaryDirectory() as tmp:
-        _, timing = intervene(ck, cfg, Path(tmp), "bench", physics, progress=False)
+        _, timing = intervene(ck, task, cfg, protocol, evaluation, Path(tmp), "bench", progress=False)
     physics.close()
-    per_step = free["total_s"] / free["control_steps"]
+    per_step = free["total_s"] / free["env_steps"]
     result = {"backend": physics.name, "decision": args.decision, "depths": args.depths, "chunk": args.chunk,
               "free_episodes": args.episodes, "free_total_s": free["total_s"],
-              "free_control_steps": free["control_steps"], "free_s_per_step": per_step,
+              "free_control_steps": free["env_steps"], "free_s_per_step": per_step,
               **{f"protocol_{k}": v for k, v in timing.items()},
               "free_s_for_branch_steps": per_step * timing["branch_steps"],
               "ratio_protocol_to_free": timing["total_s"] / (per_step * timing["branch_steps"])}

@@ -19,8 +19,9 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from protocols.deploy_pusht import deploy_pusht
+from protocols.deploy import deploy
 from slfm_cli.core import checkpoint
+from tasks.pusht_task import PushTTask
 
 
 def _half(args: tuple[str, int, int, int]) -> float:
@@ -29,8 +30,10 @@ def _half(args: tuple[str, int, int, int]) -> float:
 
     torch.set_num_threads(1)
     ck = checkpoint.load(path, expect_task="pusht")
+    task = PushTTask()
     t0 = time.perf_counter()
-    deploy_pusht(ck, seed, n, first_seed, keep_trajectories=False)
+    deploy(ck, task, task.evaluation(ck.cfg, {"first_seed": first_seed}, None), seed, n, progress=False,
+           keep_trajectories=False)
     return time.perf_counter() - t0
 
 
@@ -44,8 +47,12 @@ def main() -> None:
     ck = checkpoint.load(args.checkpoint, expect_task="pusht")
     batched, single, split = [], [], []
     for _ in range(args.repeats):
-        rows_b, _, timing_b = deploy_pusht(ck, args.seed, args.episodes, keep_trajectories=False)
-        rows_s, _, timing_s = deploy_pusht(ck, args.seed, args.episodes, keep_trajectories=False, batch=False)
+        task = PushTTask()
+        evaluation = task.evaluation(ck.cfg, {}, None)
+        rows_b, _, timing_b = deploy(ck, task, evaluation, args.seed, args.episodes, progress=False,
+                                     keep_trajectories=False)
+        rows_s, _, timing_s = deploy(ck, task, evaluation, args.seed, args.episodes, progress=False,
+                                     keep_trajectories=False, batch=False)
         columns = ["max_coverage", "success", "steps", "first_contact_side"]
         assert rows_b[columns].equals(rows_s[columns]), "batched and one-at-a-time rows differ"
         batched.append(timing_b)

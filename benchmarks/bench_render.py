@@ -39,17 +39,20 @@ def _fps(draw, states, trail) -> float:
 
 
 def d3il_states(data, n_episodes: int = 6, max_steps: int = 80):
-    from protocols.render import avoiding_episode_track
+    from protocols.render import episode_track
     from slfm_cli.core.tables import read_table
     from tasks.avoiding import make_physics
+    from tasks.avoiding_task import AvoidingTask
 
     steps, meta = read_table(TABLES / "avoiding_steps-fm-s1.parquet")
     episodes, _ = read_table(TABLES / "avoiding_episodes-fm-s1.parquet")
     physics = make_physics("d3il", float(meta["l3_radius"]), data)
+    task = AvoidingTask()
+    sim = task.on_physics(physics).make()
     tracks = []
     for row in episodes.sort_values("steps", ascending=False).head(n_episodes).itertuples():
-        track = avoiding_episode_track(physics, steps[steps.episode == row.episode], row,
-                                       int(meta["config"]["data"]["execute_steps"]))
+        track = episode_track(task, sim, steps[steps.episode == row.episode], row,
+                              int(meta["config"]["data"]["execute_steps"]))
         track.states, track.xy, track.colours = (track.states[: max_steps + 1], track.xy[: max_steps + 1],
                                                  track.colours[: max_steps + 1])
         tracks.append(track)

@@ -1,4 +1,5 @@
-"""Route control: a high-level selector drives a frozen policy through one of its latents.
+"""Route control (outcome control, on any simulated task): a high-level selector drives a frozen policy
+through one of its latents toward a target outcome label (Avoiding: a route).
 
 A schedule sets, for each *slot* of `every` policy calls from the start, what the selector
 controls (after the last slot the policy samples freely). The *interface* says what that is:
@@ -34,12 +35,12 @@ handle's mean, noise 0; the noise interface on a method with handles: the handle
 uniform 0.5, the median of pi(.|s)); with nothing left to draw (`both`, or `noise` on a method
 without handles) the two coincide. Either way the calls after the last slot sample freely.
 
-A rollout succeeds for a target when it ends successfully on exactly that route. The free
+A rollout succeeds for a target when it ends successfully with exactly that outcome (Avoiding: the route). The free
 baseline is the same rate for free sampling on the test episodes; per target the table keeps
 both outcomes per test stream (`test_hits`, `free_hits`) for the controllability gap, and the
 best-of-N curve (`budget_*`): the schedule the search would choose from its first N candidates
 (N = 1, 2, 4, ... up to its budget; exhaustive candidates in a keyed random order) with its fit
-and test success. For every target reached on a test stream, the row keeps that rollout's TCP
+and test success. For every target reached on a test stream, the row keeps that rollout's
 path (the first such test episode), the handle active on each of its steps and the points where
 the selector decided, for the report's figure.
 """
@@ -55,11 +56,11 @@ import pandas as pd
 from slfm_cli.core import rng
 from slfm_cli.core.checkpoint import Checkpoint
 from slfm_cli.core.config import MAX_SEED, ConfigError
-from tasks.avoiding import AvoidingEnv, route_string
+from slfm_cli.core.tables import FLOAT_NA, INT, STR, TableSchema
+from slfm_cli.core.task_contract import Evaluation, Task
 
 from .rollout import CallLog, OpenLoopSchedule, Rollouts, StepLog, per_row
 
-ALL_ROUTES = tuple(f"{a}{b}{c}" for a in range(2) for b in range(3) for c in range(4))
 SEARCHES = ("exhaustive", "cem")
 INTERFACES = ("handle", "noise", "both")
 NOISE_SPACES = ("codebook", "continuous")
@@ -72,6 +73,14 @@ MIN_TEST_EPISODES = 32  # held-out streams per target: fewer make its test succe
 MAX_RANGE_EPISODES = 100_000  # a range's rollouts run as one batch (as deploy --episodes)
 MAX_EXHAUSTIVE = 4096  # schedules an exhaustive search rolls out on every fit stream
 NO_PATH = {"path_episode": -1, "path": None, "path_handle": None, "path_decisions": None}  # rows with no figure path
+
+
+# The per-target table (`TASK_control`), for every task alike.
+CONTROL_SCHEMA = TableSchema(
+    {"method": STR, "seed": INT, "target": STR, "search": STR, "slots": INT, "every": INT, "fit_episodes": INT,
+     "fit_success": FLOAT_NA, "test_success": FLOAT_NA, "free_success": FLOAT_NA},
+    ("method", "seed", "search", "slots", "every", "source_noise", "fit_episodes", "interface", "noise_space", "atoms",
+     "target"))
 
 
 @dataclass(frozen=True)
@@ -112,6 +121,32 @@ class ControlConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+@dataclass(frozen=True)
+class TaskEvaluation:
+    """A task and where its checkpoint is evaluated: what every route-control rollout runs on and is labelled by."""
+
+    task: Task
+    evaluation: Evaluation
+
+    def outcomes(self, state) -> list[str]:
+        return self.task.outcomes(state)
+
+    def success(self, state) -> np.ndarray:
+        return self.task.success(state)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        labels = self.task.outcome_labels
+        if labels is None:
+            raise ConfigError(f"task '{self.task.name}' has no finite set of {self.task.outcome_name}s: give --targets")
+        return tuple(labels)
+
+    @property
+    def histogram_column(self) -> str:
+        """The column of a table's per-target histogram of test outcomes ('test_routes' on Avoiding)."""
+        return f"test_{self.task.outcome_name}s"
 
 
 @dataclass(frozen=True)
@@ -203,14 +238,21 @@ def steering_for(ck: Checkpoint, cfg: ControlConfig) -> Steering:
     return Steering(cfg.interface, cfg.noise_space, policy.n_handles, d, atoms)
 
 
-def parse_targets(text: str) -> tuple[str, ...]:
+def parse_targets(text: str, task: Task) -> tuple[str, ...]:
+    """'all' (the task's outcome labels) or a comma list of them (any labels where the set is not finite)."""
+    labels = task.outcome_labels
     if text.strip() == "all":
-        return ALL_ROUTES
+        if labels is None:
+            raise ConfigError(f"--targets all: task '{task.name}' has no finite set of {task.outcome_name}s; list the "
+                              "targets")
+        return tuple(labels)
     targets = tuple(t.strip() for t in text.split(",") if t.strip())
-    bad = [t for t in targets if t not in ALL_ROUTES]
+    bad = [t for t in targets if labels is not None and t not in labels]
     if bad or not targets:
-        raise ConfigError(f"--targets: unknown route(s) {', '.join(bad) or '(none given)'}: a route is 3 digits "
-                          "(L1 0-1, L2 0-2, L3 0-3), e.g. 012, or 'all'")
+        more = ", ..." if labels is not None and len(labels) > 30 else ""
+        shown = "" if labels is None else f" (choose from {', '.join(labels[:30])}{more})"
+        raise ConfigError(f"--targets: unknown {task.outcome_name}(s) {', '.join(bad) or '(none given)'}{shown}, "
+                          "or 'all'")
     return tuple(dict.fromkeys(targets))
 
 
@@ -236,8 +278,9 @@ def _per_call(plans: Plans, rows_schedule: np.ndarray, every: int) -> tuple[np.n
     return handles, np.repeat(plans.noise, every, axis=1)[rows_schedule].transpose(1, 0, 2)
 
 
-def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray | Plans, episodes: np.ndarray,
-                      every: int, zero_noise: bool = False, fixed_handle_draw: bool = False) -> pd.DataFrame:
+def rollout_schedules(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: np.ndarray | Plans,
+                      episodes: np.ndarray, every: int, zero_noise: bool = False,
+                      fixed_handle_draw: bool = False) -> pd.DataFrame:
     """Every schedule (handles (S, slots), or Plans) on every stream episode, one batch: rows (schedule,
     episode, route, success)."""
     plans = schedules if isinstance(schedules, Plans) else Plans(np.asarray(schedules, dtype=np.int64))
@@ -250,37 +293,48 @@ def rollout_schedules(ck: Checkpoint, physics, seed: int, schedules: np.ndarray 
     unique = plans.take(first)
     rows_unique = np.repeat(np.arange(len(unique)), n_e)
     handles, noise = _per_call(unique, rows_unique, every)
-    runner = Rollouts(ck, seed, AvoidingEnv(len(rows_unique), physics))
     free = (unique.handles < 0).all() and unique.noise is None
     plan = None if free else OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw)  # free: deployment
-    state = runner.run(runner.initial(np.tile(episodes, len(unique))), schedule=plan)
+    sim = bench.evaluation.make()
+    try:
+        runner = Rollouts(ck, seed, sim)
+        state = runner.run(runner.initial(np.tile(episodes, len(unique))), schedule=plan)
+    finally:
+        sim.close()
     at = (np.repeat(inverse.reshape(-1), n_e) * n_e + np.tile(np.arange(n_e), n_s))
-    routes = np.array([route_string(d) for d in state.env.route_digits], dtype=object)
+    outcomes = np.array(bench.outcomes(state.env), dtype=object)
     return pd.DataFrame({"schedule": np.repeat(np.arange(n_s), n_e), "episode": np.tile(episodes, n_s),
-                         "route": routes[at], "success": state.env.success[at]})
+                         "route": outcomes[at], "success": np.asarray(bench.success(state.env))[at]})
 
 
-def schedule_paths(ck: Checkpoint, physics, seed: int, schedules: np.ndarray | Plans, episodes: np.ndarray,
-                   every: int, zero_noise: bool = False, fixed_handle_draw: bool = False) -> list[dict]:
-    """Rollout i of schedule i on stream episode i, logged: its TCP path (start, then after each
-    step), the handle that produced each step's action and the path indices of the slot decisions.
+def schedule_paths(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: np.ndarray | Plans,
+                   episodes: np.ndarray, every: int, zero_noise: bool = False,
+                   fixed_handle_draw: bool = False) -> list[dict]:
+    """Rollout i of schedule i on stream episode i, logged: its path (the position part of the observation at
+    the start, then after each step), the handle that produced each step's action and the path indices of the
+    slot decisions.
 
     Rollouts are batch-invariant, so these rows equal the same rows inside `rollout_schedules`."""
     plans = schedules if isinstance(schedules, Plans) else Plans(np.asarray(schedules, dtype=np.int64))
-    runner = Rollouts(ck, seed, AvoidingEnv(len(episodes), physics))
     handles, noise = _per_call(plans, np.arange(len(plans)), every)
-    state = runner.initial(np.asarray(episodes))
-    start = state.history[:, -1, AvoidingEnv.POSITION].copy()
-    steps, calls = StepLog(), CallLog()
-    runner.run(state, schedule=OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw), steps_log=steps,
-               calls_log=calls)
+    sim = bench.evaluation.make()
+    try:
+        runner = Rollouts(ck, seed, sim)
+        state = runner.initial(np.asarray(episodes))
+        position = sim.POSITION
+        start = state.history[:, -1, position].copy()
+        steps, calls = StepLog(), CallLog()
+        runner.run(state, schedule=OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw), steps_log=steps,
+                   calls_log=calls)
+    finally:
+        sim.close()
     traj = per_row(steps, len(episodes))
     row, step, call = (np.concatenate(x) for x in (calls.row, calls.step, calls.call))
     handle = np.concatenate(calls.handle)
     out = []
     for i in range(len(episodes)):
         mine = row == i
-        path = np.vstack([start[i], traj[i][:, AvoidingEnv.POSITION]])
+        path = np.vstack([start[i], traj[i][:, position]])
         # step j (path segment j -> j + 1) executes the chunk of the last call made at or before it
         made = np.searchsorted(step[mine], np.arange(len(path) - 1), side="right") - 1
         decided = (call[mine] % every == 0) & (call[mine] < plans.handles.shape[1] * every)
@@ -323,7 +377,8 @@ def _outcome_rates(outcomes: pd.DataFrame, targets: tuple[str, ...], ids: np.nda
     return np.stack([_reached(outcomes, t).groupby(by).mean().reindex(ids).to_numpy() for t in targets])
 
 
-def _exhaustive(ck: Checkpoint, cfg: ControlConfig, physics, steering: Steering, fit: np.ndarray) -> SearchResult:
+def _exhaustive(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: Steering,
+                fit: np.ndarray) -> SearchResult:
     n = steering.n_options
     if n ** cfg.slots > MAX_EXHAUSTIVE:
         raise ConfigError(f"--search exhaustive: {n}^{cfg.slots} schedules is too many (at most {MAX_EXHAUSTIVE}); "
@@ -331,7 +386,7 @@ def _exhaustive(ck: Checkpoint, cfg: ControlConfig, physics, steering: Steering,
     options = np.array(list(itertools.product(range(n), repeat=cfg.slots)), dtype=np.int64)
     plans = steering.option_plans(options)
     zero = cfg.source_noise == "zero"
-    outcomes = rollout_schedules(ck, physics, cfg.seed, plans, fit, cfg.every, zero and cfg.interface == "handle",
+    outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, zero and cfg.interface == "handle",
                                  zero and cfg.interface == "noise")
     rates = _outcome_rates(outcomes, cfg.targets, np.arange(len(options)))
     # the order a budget of N candidates meets them: a keyed random permutation, the same for every target
@@ -341,7 +396,8 @@ def _exhaustive(ck: Checkpoint, cfg: ControlConfig, physics, steering: Steering,
     return SearchResult(plans, options, history)
 
 
-def _cem(ck: Checkpoint, cfg: ControlConfig, physics, steering: Steering, fit: np.ndarray) -> SearchResult:
+def _cem(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: Steering, fit: np.ndarray
+         ) -> SearchResult:
     """The cross-entropy method per target: categorical distributions per slot over the options, or Gaussians
     over the slot noise vectors (with `both`, over the handles and the noise together)."""
     slots, d, zero = cfg.slots, steering.noise_dim, cfg.source_noise == "zero"
@@ -367,7 +423,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, physics, steering: Steering, fit: n
         else:
             handles = np.concatenate(options) if n_cat else np.full((len(cfg.targets) * cfg.population, slots), -1)
             plans = Plans(handles, np.concatenate(noise))
-        outcomes = rollout_schedules(ck, physics, cfg.seed, plans, fit, cfg.every,
+        outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every,
                                      zero and cfg.interface == "handle", zero and cfg.interface == "noise")
         first = sum(len(p) for p in drawn_plans)
         drawn_plans.append(plans)
@@ -390,7 +446,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, physics, steering: Steering, fit: n
     return SearchResult(Plans.concatenate(drawn_plans), options, history)
 
 
-def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
+def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.DataFrame:
     """One row per target: chosen schedule, fit and test success, free baseline, test route histogram, the
     per-stream outcomes and the best-of-N curve."""
     steering = steering_for(ck, cfg)
@@ -398,22 +454,22 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
     zero_handle, fixed_draw = zero and cfg.interface == "handle", zero and cfg.interface == "noise"
     fit = np.arange(*cfg.fit_episodes)
     test = np.arange(*cfg.test_episodes)
-    result = (_exhaustive if cfg.search == "exhaustive" else _cem)(ck, cfg, physics, steering, fit)
+    result = (_exhaustive if cfg.search == "exhaustive" else _cem)(ck, cfg, bench, steering, fit)
     total = len(result.history[cfg.targets[0]])
     curve = budgets(total)
     chosen = {t: result.best(t) for t in cfg.targets}
     per_budget = {t: [result.best(t, n) for n in curve] for t in cfg.targets}
     # every candidate some budget chooses is rolled out once on the test streams; the full budget's is the row's
     tested_ids = sorted({c for t in cfg.targets for c, _ in per_budget[t]})
-    tested = rollout_schedules(ck, physics, cfg.seed, result.plans.take(tested_ids), test, cfg.every, zero_handle,
+    tested = rollout_schedules(ck, bench, cfg.seed, result.plans.take(tested_ids), test, cfg.every, zero_handle,
                                fixed_draw)
     tested["candidate"] = np.asarray(tested_ids)[tested.schedule.to_numpy()]
-    free = _free_rollouts(ck, cfg, physics)
+    free = _free_rollouts(ck, cfg, bench)
     hits_of = {t: _hits(tested, t) for t in cfg.targets}
     shown_rows = [(i, t, int(hits_of[t][chosen[t][0]].idxmax())) for i, t in enumerate(cfg.targets)
                   if hits_of[t][chosen[t][0]].any()]
     paths = dict(zip([i for i, _, _ in shown_rows], schedule_paths(
-        ck, physics, cfg.seed, result.plans.take([chosen[t][0] for _, t, _ in shown_rows]),
+        ck, bench, cfg.seed, result.plans.take([chosen[t][0] for _, t, _ in shown_rows]),
         np.array([e for _, _, e in shown_rows]), cfg.every, zero_handle, fixed_draw), strict=True)
                  ) if shown_rows else {}
     shown_episode = {i: e for i, _, e in shown_rows}
@@ -427,7 +483,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
                 else steering.plan_text(plan.handles[0]))
         rows.append({"target": target, "schedule": text, "fit_success": fit_success,
                      "test_success": float(_reached(mine, target).mean()), "free_success": float(free[target].mean()),
-                     "test_routes": mine.route.value_counts().to_json(), "fit_episodes": len(fit),
+                     bench.histogram_column: mine.route.value_counts().to_json(), "fit_episodes": len(fit),
                      "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots,
                      "source_noise": cfg.source_noise, "interface": cfg.interface, "noise_space": cfg.noise_space,
                      "atoms": cfg.atoms,
@@ -447,19 +503,19 @@ def _hits(tested: pd.DataFrame, target: str) -> dict[int, pd.Series]:
     return {int(c): g.set_index("episode").hit for c, g in ok.groupby("candidate")}
 
 
-def _free_rollouts(ck: Checkpoint, cfg: ControlConfig, physics) -> dict[str, np.ndarray]:
+def _free_rollouts(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> dict[str, np.ndarray]:
     """Per target, whether free sampling ended successfully on it on each test stream (stream order)."""
-    free = rollout_schedules(ck, physics, cfg.seed, np.full((1, cfg.slots), -1), np.arange(*cfg.test_episodes),
+    free = rollout_schedules(ck, bench, cfg.seed, np.full((1, cfg.slots), -1), np.arange(*cfg.test_episodes),
                              cfg.every).sort_values("episode")
     return {t: _reached(free, t).to_numpy() for t in cfg.targets}
 
 
-def free_baseline(ck: Checkpoint, cfg: ControlConfig, physics) -> pd.DataFrame:
+def free_baseline(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.DataFrame:
     """Methods without handles and no steering interface: only the free-sampling rate of each target."""
-    free = _free_rollouts(ck, cfg, physics)
+    free = _free_rollouts(ck, cfg, bench)
     n_test = cfg.test_episodes[1] - cfg.test_episodes[0]
     return pd.DataFrame([{"target": t, "schedule": "", "fit_success": np.nan, "test_success": np.nan,
-                          "free_success": float(free[t].mean()), "test_routes": "", "fit_episodes": 0,
+                          "free_success": float(free[t].mean()), bench.histogram_column: "", "fit_episodes": 0,
                           "test_episodes": n_test, "search": "none", "every": cfg.every, "slots": cfg.slots,
                           "source_noise": "stream", "interface": "none", "noise_space": "", "atoms": 0, **NO_PATH,
                           "handle_schedule": None, "noise_schedule": None, "noise_atoms": None, "test_hits": None,

@@ -1,18 +1,14 @@
-"""Same-prefix counterfactual protocol on Avoiding.
+"""The same-prefix counterfactual protocol, for any simulated task (slfm_cli/core/task_contract.py).
 
-1. Matched states. Free rollouts of episodes 0, 1, ... (the deployment streams). A decision
-   rule names the decision call of an episode: its first policy call, at or after call
-   `min_prefix_calls`, whose handle distribution pi(.|s) has entropy at least
-   `entropy_threshold * ln K` (methods without a handle prior skip that test, so their rows
-   record threshold 0; the default is 0.5 for `band` and 0 for `depth`) and whose
-   observed TCP y
-   - `band`: lies in the pre-obstacle band [-0.30, -0.02] (the paper's wording; the start
-     y = -0.28 lies in it, so with the default threshold this is usually the first call);
-   - `depth` (one rule per depth y_d of `depths`): is at least y_d, so the prefix reaches
-     that far into the course. All depths are searched on the same free episodes.
-   For each rule the first `n_states` episodes that have a decision call are its matched
-   states. The search advances episodes one policy call at a time and drops an episode once
-   every rule has its call or the episode has ended (or, for `band`, passed the band).
+1. Matched states. Free rollouts of episodes 0, 1, ... (the deployment streams). A decision rule of the
+   task (`Task.protocol`: Avoiding's band and depths, PushT's contact rule, ...) names the decision call
+   of an episode: its first policy call, at or after call `min_prefix_calls`, whose handle distribution
+   pi(.|s) has entropy at least `entropy_threshold * ln K` (methods without a handle prior skip that
+   test, so their rows record threshold 0; the task gives each rule family's default) and at which the
+   rule holds on the state just before the call. All rules are searched on the same free episodes. For
+   each rule the first `n_states` episodes that have a decision call are its matched states. The
+   search advances episodes one policy call at a time and drops an episode once every rule has its call
+   or the episode has ended (or can no longer meet a rule).
 2. Replay. Each matched episode is replayed from reset with the same streams up to, not
    including, its decision call; the replayed state equals the original rollout's.
 3. Branch. From that state every branch forces its handle (or, for FM, draws its source
@@ -24,15 +20,10 @@
    exact control: separation 0), and k with a branch-specific noise stream inside the
    window (`same_handle_new_noise`: how much noise alone changes, with the handle held).
    Methods without handles run K noise branches and their exact controls.
-4. Label. Route and success of each branch; `future_sep_m` is the mean distance between
-   the two branches' actual positions over the control steps after the decision call,
-   up to the later branch's end, a finished branch holding its final position;
-   `first_chunk_gap` is the distance between the two action chunks (flattened, metres of
-   commanded displacement per step) the policy produced at the decision call itself: how far
-   apart the intervention puts the actions before any feedback. For the first PATH_STATES
-   states of each rule the exact-control rows (one per handle or noise branch) carry `path`,
-   the branch's observed TCP after every step from the decision on (flat float32 x, y), for the
-   branch figure.
+4. Label. The task writes one row per pair (`Task.pair_row`): the outcome and success of each branch,
+   how far apart they went after the decision, the distance between the two action chunks the policy
+   produced at the decision call itself (how far apart the intervention puts the actions before any
+   feedback), and, for the first PATH_STATES states of each rule, each exact control's path.
 """
 
 from __future__ import annotations
@@ -43,7 +34,7 @@ import json
 import math
 import re
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -51,18 +42,12 @@ import pandas as pd
 
 from slfm_cli.core.checkpoint import Checkpoint, training_provenance
 from slfm_cli.core.config import ConfigError
-from slfm_cli.core.tables import read_table, write_table
-from tasks.avoiding import AvoidingEnv, route_string
+from slfm_cli.core.tables import BOOL, INT, STR, TableSchema, read_table, write_table
+from slfm_cli.core.task_contract import Evaluation, PairContext, ProtocolSetting, Task
 
 from .rollout import CallLog, Intervention, Rollouts, RolloutState, StepLog, per_row
 
-BAND = (-0.30, -0.02)
-PATH_STATES = 4  # per rule, the first matched states whose exact-control rows keep the branch's TCP path
-DECISION_RULES = ("band", "depth")
-# Default entropy threshold (fraction of ln K) per rule family. The depth rule's decision is defined by
-# the depth alone: a threshold there would pick other states for a method with a handle prior than for
-# one without, and the contrast between them would compare two different sets of decision states.
-DEFAULT_ENTROPY_THRESHOLD = {"band": 0.5, "depth": 0.0}
+PATH_STATES = 4  # per rule, the first matched states whose exact-control rows keep the branch's path
 NOISE_CONTROL = "same_handle_new_noise"
 
 
@@ -70,50 +55,27 @@ NOISE_CONTROL = "same_handle_new_noise"
 class InterveneConfig:
     pairs: tuple[tuple[int, int], ...]
     window: int = 5
-    n_states: int = 64  # matched states per decision rule (per depth)
-    entropy_threshold: float | None = None  # fraction of ln K; None: the rule family's default
-    candidates: int = 0  # free episodes searched for matched states; 0 = 4 * n_states
-    chunk: int = 40  # matched states per resumable part: 40 x 12 branches = a 480-row batch
+    n_states: int = 64  # matched states per decision rule
+    entropy_threshold: float = 0.0  # fraction of ln K
+    candidates: int = 0  # free episodes searched for matched states; 0 = the task's default per state
+    chunk: int = 40  # matched states per resumable part
     seed: int = 0
-    decision: str = "band"
-    depths: tuple[float, ...] = ()  # decision == "depth": observed y each prefix must reach
     min_prefix_calls: int = 0
-
-    def __post_init__(self) -> None:
-        if self.entropy_threshold is None:
-            object.__setattr__(self, "entropy_threshold", DEFAULT_ENTROPY_THRESHOLD.get(self.decision, 0.0))
+    task_options: dict = field(default_factory=dict)  # what the task's protocol records of its own options
 
     def to_dict(self) -> dict:
-        return asdict(self)
-
-    def rules(self) -> list[tuple[str, float]]:
-        """(decision_rule label, depth or NaN) of every rule the states are matched under."""
-        if self.decision == "band":
-            return [("band", math.nan)]
-        return [(f"depth>={y:g}", float(y)) for y in self.depths]
+        out = asdict(self)
+        return {**{k: v for k, v in out.items() if k != "task_options"}, **out["task_options"]}
 
 
-def parse_depths(text: str, decision: str) -> tuple[float, ...]:
-    """`--depths Y1,Y2,...`: increasing y values before the finish line (decision rule `depth` only)."""
-    from tasks.avoiding import SUCCESS_Y
-
-    if decision not in DECISION_RULES:
-        raise ConfigError(f"--decision must be one of {', '.join(DECISION_RULES)}, got '{decision}'")
-    if decision == "band":
-        if text.strip():
-            raise ConfigError("--depths needs --decision depth")
-        return ()
-    try:
-        depths = tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise ConfigError(f"--depths must be comma-separated numbers, got '{text}'") from None
-    if not depths:
-        raise ConfigError("--decision depth needs --depths Y1,Y2,... (e.g. -0.25,-0.05,0.2)")
-    if any(not math.isfinite(y) for y in depths) or list(depths) != sorted(set(depths)):
-        raise ConfigError(f"--depths must be finite and strictly increasing, got '{text}'")
-    if depths[-1] >= SUCCESS_Y:
-        raise ConfigError(f"--depths: {depths[-1]:g} is at or past the finish line y = {SUCCESS_Y:g}")
-    return depths
+def interventions_schema(task: Task) -> TableSchema:
+    """The per-pair table (`TASK_interventions`): the matched state, the intervention and both branches' outcome
+    and success, and the task's own columns."""
+    prefix = task.pair_outcome_prefix or task.outcome_name
+    return TableSchema({"method": STR, "seed": INT, "state_id": INT, "intervention": STR, "handle_a": INT,
+                        "handle_b": INT, f"{prefix}_a": STR, f"{prefix}_b": STR, "success_a": BOOL, "success_b": BOOL,
+                        **task.pair_schema},
+                       ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"))
 
 
 def parse_pairs(text: str, n_handles: int) -> tuple[tuple[int, int], ...]:
@@ -142,44 +104,53 @@ def intervention_kind(ck: Checkpoint) -> tuple[str, str]:
     return ck.policy.change_kind, "same_handle"
 
 
-def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, physics,
+def find_matched_states(ck: Checkpoint, cfg: InterveneConfig, protocol: ProtocolSetting, evaluation: Evaluation,
                         timing: dict | None = None) -> pd.DataFrame:
-    """Decision calls of free episodes 0..candidates-1 under every rule of cfg; each episode is
-    advanced one policy call at a time and dropped as soon as every rule has its call or it can
-    no longer have one, so the search costs only the prefixes."""
-    n_candidates = cfg.candidates or 4 * cfg.n_states
-    runner = Rollouts(ck, cfg.seed, AvoidingEnv(n_candidates, physics))
-    state = runner.initial(np.arange(n_candidates))
-    threshold = cfg.entropy_threshold * math.log(ck.policy.n_handles) if ck.policy.has_handles else -1.0
-    rules = cfg.rules()
-    found: list[dict] = []
-    resolved: set[tuple[int, int]] = set()  # (rule index, episode)
-    steps = 0
-    while len(state.episode):
-        calls = CallLog()
-        before = state.env.steps.copy()
-        state = runner.run(state, calls_log=calls, stop_at_call=state.calls + 1)
-        steps += int((state.env.steps - before).sum())
-        made = calls.frame()
-        eligible = (made.entropy >= threshold) & (made.call >= cfg.min_prefix_calls)
-        for r, (label, depth) in enumerate(rules):
-            at = (made.y >= BAND[0]) & (made.y <= BAND[1]) if label == "band" else made.y >= depth
-            for row in made[eligible & at].itertuples():
-                if (r, row.episode) not in resolved:
-                    resolved.add((r, row.episode))
-                    found.append({"decision_rule": label, "decision_depth": depth, "episode": row.episode,
-                                  "decision_call": row.call, "decision_step": row.step,
-                                  "decision_entropy": row.entropy})
-        y_now = state.history[:, -1, 3]
-        keep = [i for i, e in enumerate(state.episode) if not state.env.done[i] and any(
-            (r, e) not in resolved and (label != "band" or y_now[i] <= BAND[1])
-            for r, (label, _) in enumerate(rules))]
-        state = state.take(np.asarray(keep, dtype=np.int64))
+    """Decision calls of free episodes 0..candidates-1 under every rule; each episode is advanced one policy
+    call at a time and dropped as soon as every rule has its call or it can no longer have one, so the search
+    costs only the prefixes."""
+    n_candidates = cfg.candidates or protocol.candidates_per_state * cfg.n_states
+    sim = evaluation.make()
+    try:
+        runner = Rollouts(ck, cfg.seed, sim)
+        state = runner.initial(np.arange(n_candidates))
+        threshold = cfg.entropy_threshold * math.log(ck.policy.n_handles) if ck.policy.has_handles else -1.0
+        rules = protocol.rules
+        found: list[dict] = []
+        resolved: set[tuple[int, int]] = set()  # (rule index, episode)
+        steps = 0
+        while len(state.episode):
+            before_call = state.take(np.arange(len(state.episode)))  # the rules read the state just before a call
+            at = [rule.at(before_call) for rule in rules]
+            calls = CallLog()
+            before = state.env.steps.copy()
+            state = runner.run(state, calls_log=calls, stop_at_call=state.calls + 1)
+            steps += int((state.env.steps - before).sum())
+            if calls.row:
+                rows, call, step = (np.concatenate(x) for x in (calls.row, calls.call, calls.step))
+                entropy = np.concatenate(calls.entropy)
+                eligible = (entropy >= threshold) & (call >= cfg.min_prefix_calls)
+                for r, rule in enumerate(rules):
+                    for i in np.flatnonzero(eligible & at[r][rows]):
+                        episode = int(before_call.episode[rows[i]])
+                        if (r, episode) not in resolved:
+                            resolved.add((r, episode))
+                            found.append({"decision_rule": rule.label, "decision_depth": rule.depth,
+                                          "episode": episode, "decision_call": int(call[i]),
+                                          "decision_step": int(step[i]), "decision_entropy": float(entropy[i])})
+            possible = [np.ones(len(state.episode), bool) if rule.possible is None else rule.possible(state)
+                        for rule in rules]
+            live = sim.live()  # the simulator holds the state the run ended in
+            keep = [i for i, e in enumerate(state.episode) if live[i] and any(
+                (r, int(e)) not in resolved and possible[r][i] for r in range(len(rules)))]
+            state = state.take(np.asarray(keep, dtype=np.int64))
+    finally:
+        sim.close()
     if timing is not None:
         timing["search_steps"] = steps
     columns = ["decision_rule", "decision_depth", "episode", "decision_call", "decision_step", "decision_entropy"]
     table = pd.DataFrame(found, columns=columns)
-    order = {label: r for r, (label, _) in enumerate(rules)}
+    order = {rule.label: r for r, rule in enumerate(rules)}
     table = table.assign(_rule=table.decision_rule.map(order)).sort_values(["_rule", "episode"])
     first = table.groupby("_rule", sort=True).head(cfg.n_states).drop(columns="_rule").reset_index(drop=True)
     first["rule_rank"] = first.groupby("decision_rule", sort=False).cumcount()
@@ -192,14 +163,6 @@ def replay_prefix(runner: Rollouts, episodes: np.ndarray, decision_calls: np.nda
     return runner.run(runner.initial(episodes), stop_at_call=decision_calls)
 
 
-def _separation(pos_a: np.ndarray, pos_b: np.ndarray) -> float:
-    n = max(len(pos_a), len(pos_b))
-    if n == 0:
-        return 0.0
-    pad = lambda p: np.concatenate([p, np.repeat(p[-1:], n - len(p), 0)]) if len(p) < n else p  # noqa: E731
-    return float(np.linalg.norm(pad(pos_a) - pad(pos_b), axis=1).mean())
-
-
 def first_chunks(log: CallLog, first_call: np.ndarray) -> np.ndarray:
     """(rows, chunk * act_dim) the raw action chunk each branch row's policy made at its decision call."""
     rows, calls, actions = (np.concatenate(x) for x in (log.row, log.call, log.action))
@@ -207,12 +170,6 @@ def first_chunks(log: CallLog, first_call: np.ndarray) -> np.ndarray:
     out = np.full((len(first_call), actions.shape[1]), np.nan)
     out[rows[at]] = actions[at]
     return out
-
-
-def _state_key(history: np.ndarray, commanded: np.ndarray) -> str:
-    """A short digest of a decision state's observation history (distinct physical states)."""
-    return hashlib.blake2b(np.ascontiguousarray(history).tobytes() + np.ascontiguousarray(commanded).tobytes(),
-                           digest_size=8).hexdigest()
 
 
 @dataclass(frozen=True)
@@ -253,46 +210,45 @@ def plan_branches(ck: Checkpoint, decision_calls: np.ndarray, window: int) -> Br
     return BranchPlan(K, n_arms, np.repeat(np.arange(n_states), n_arms), first_call, iv)
 
 
-def run_chunk(ck: Checkpoint, cfg: InterveneConfig, states: pd.DataFrame, physics,
+def run_chunk(ck: Checkpoint, task: Task, cfg: InterveneConfig, states: pd.DataFrame, evaluation: Evaluation,
               runner_timing: dict | None = None) -> pd.DataFrame:
+    """The rows of the pairs of a chunk of matched states: replay, branch, and the task's row per pair."""
     changed, control = intervention_kind(ck)
-    runner = Rollouts(ck, cfg.seed, AvoidingEnv(len(states), physics))
-    prefix = replay_prefix(runner, states.episode.to_numpy(), states.decision_call.to_numpy())
-    plan = plan_branches(ck, states.decision_call.to_numpy(), cfg.window)
-    branches = prefix.take(plan.take)
-    steps, calls = StepLog(), CallLog()
-    start_steps = branches.env.steps.copy()
-    final = runner.run(branches, intervention=plan.intervention, steps_log=steps, calls_log=calls)
+    sim = evaluation.make()
+    try:
+        runner = Rollouts(ck, cfg.seed, sim)
+        prefix = replay_prefix(runner, states.episode.to_numpy(), states.decision_call.to_numpy())
+        plan = plan_branches(ck, states.decision_call.to_numpy(), cfg.window)
+        branches = prefix.take(plan.take)
+        steps, calls = StepLog(), CallLog()
+        start_steps = branches.env.steps.copy()
+        replayed_before = getattr(sim, "replayed_steps", 0)
+        final = runner.run(branches, intervention=plan.intervention, steps_log=steps, calls_log=calls)
+        replayed = getattr(sim, "replayed_steps", 0) - replayed_before
+    finally:
+        sim.close()
     chunks = first_chunks(calls, plan.first_call)
     if runner_timing is not None:
         runner_timing["policy_s"] = runner_timing.get("policy_s", 0.0) + runner.policy_s
         runner_timing["env_s"] = runner_timing.get("env_s", 0.0) + runner.env_s
         runner_timing["branch_steps"] = runner_timing.get("branch_steps", 0) + int(
             (final.env.steps - start_steps).sum())
-        runner_timing["replay_steps"] = runner_timing.get("replay_steps", 0) + int(prefix.env.steps.sum())
-    traj = [obs[:, AvoidingEnv.POSITION] for obs in per_row(steps, len(plan.take))]
+        runner_timing["replay_steps"] = runner_timing.get("replay_steps", 0) + int(prefix.env.steps.sum()) + replayed
+    frames = per_row(steps, len(plan.take))
     threshold = float(cfg.entropy_threshold) if ck.policy.has_handles else 0.0  # no prior: no entropy test
-    routes = [route_string(row) for row in final.env.route_digits]
-    at_decision = [route_string(row) for row in prefix.env.route_digits]
+    outcomes, successes = task.outcomes(final.env), task.success(final.env)
+    n_steps, at_decision = task.episode_steps(final.env), task.outcomes(prefix.env)
     out = []
     for s_idx, st in enumerate(states.itertuples()):
-        key = _state_key(prefix.history[s_idx], prefix.env.commanded[s_idx])
+        key = hashlib.blake2b(task.state_key(prefix, s_idx), digest_size=8).hexdigest()
         keep_path = getattr(st, "rule_rank", PATH_STATES) < PATH_STATES
         for kind, ha, hb, ra, rb in plan.jobs(s_idx, cfg.pairs, changed, control):
-            out.append({"state_id": st.state_id, "decision_rule": st.decision_rule,
-                        "decision_depth": st.decision_depth, "episode": st.episode,
-                        "decision_call": st.decision_call, "decision_step": st.decision_step,
-                        "decision_entropy": st.decision_entropy, "decision_state": key,
-                        "entropy_threshold": threshold, "min_prefix_calls": cfg.min_prefix_calls,
-                        "route_at_decision": at_decision[s_idx],
-                        "intervention": kind, "handle_a": ha, "handle_b": hb,
-                        "route_a": routes[ra], "route_b": routes[rb],
-                        "success_a": bool(final.env.success[ra]), "success_b": bool(final.env.success[rb]),
-                        "steps_a": int(final.env.steps[ra]), "steps_b": int(final.env.steps[rb]),
-                        "future_sep_m": _separation(traj[ra], traj[rb]),
-                        "first_chunk_gap": float(np.linalg.norm(chunks[ra] - chunks[rb])),
-                        "path": (traj[ra].astype(np.float32).reshape(-1).tolist()
-                                 if keep_path and kind == control else None)})
+            out.append(task.pair_row(PairContext(
+                state=st, decision_state=key, entropy_threshold=threshold, min_prefix_calls=cfg.min_prefix_calls,
+                outcome_at_decision=at_decision[s_idx], kind=kind, handle_a=ha, handle_b=hb, row_a=ra, row_b=rb,
+                final=final.env, outcomes=outcomes, successes=successes, steps=n_steps, frames=frames,
+                chunks=chunks, keep_path=keep_path and kind == control, position=sim.POSITION,
+                evaluation=evaluation)))
     return pd.DataFrame(out)
 
 
@@ -434,19 +390,19 @@ def _read_part(path: Path, run_id: str) -> pd.DataFrame | None:
     return df
 
 
-def intervene(ck: Checkpoint, cfg: InterveneConfig, out_dir: Path, tag: str, physics, progress: bool = True
-              ) -> tuple[Path, dict]:
-    """Run the Avoiding protocol on a backend's physics with resumable parts under out_dir;
-    returns the final table's path and timing."""
+def intervene(ck: Checkpoint, task: Task, cfg: InterveneConfig, protocol: ProtocolSetting, evaluation: Evaluation,
+              out_dir: Path, tag: str, progress: bool = True) -> tuple[Path, dict]:
+    """Run the protocol with resumable parts under out_dir; returns the final table's path and timing."""
     return run_protocol(
-        ck, cfg, out_dir, tag, {"backend": physics.name, "l3_radius": physics.l3_radius},
-        lambda timing: find_matched_states(ck, cfg, physics, timing),
-        lambda chunk, timing: run_chunk(ck, cfg, chunk, physics, timing), "avoiding_interventions", progress)
+        ck, cfg, out_dir, tag, evaluation.protocol_columns,
+        lambda timing: find_matched_states(ck, cfg, protocol, evaluation, timing),
+        lambda chunk, timing: run_chunk(ck, task, cfg, chunk, evaluation, timing), f"{task.name}_interventions",
+        [rule.label for rule in protocol.rules], progress, hint=protocol.hint)
 
 
 def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict, find_states, run_part,
-                 kind: str, progress: bool = True,
-                 hint: str = "lower --entropy-threshold or raise --candidates") -> tuple[Path, dict]:
+                 kind: str, rule_labels: list[str], progress: bool = True,
+                 hint: str = "raise --candidates") -> tuple[Path, dict]:
     """A protocol run of any task in resumable parts: `find_states(timing)` names the matched
     states, `run_part(states, timing)` makes the rows of a chunk of them; the table
     `out_dir/KIND-TAG.parquet` gets env_columns (the environment's identity) in front; `hint`
@@ -484,7 +440,7 @@ def run_protocol(ck: Checkpoint, cfg, out_dir: Path, tag: str, env_columns: dict
         if len(states) == 0:
             _discard_parts(parts)  # nothing to resume: a rerun with other arguments must not be refused
             raise ConfigError(f"no matched decision state found: {hint}")
-        missing = [label for label, _ in cfg.rules() if label not in set(states.decision_rule)]
+        missing = [label for label in rule_labels if label not in set(states.decision_rule)]
         if missing:
             timing["rules_without_states"] = missing  # reported as 0 rows, with a warning, by the CLI
         chunks = [states.iloc[i:i + cfg.chunk] for i in range(0, len(states), cfg.chunk)]

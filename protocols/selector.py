@@ -9,11 +9,12 @@ vector (Box(-NOISE_BOUND, NOISE_BOUND, (initial_noise_dim,)): DSRL's action, bou
 draw almost always is; actions outside are clipped to it. The Box is the source's own scale rather
 than [-1, 1], so a fresh Gaussian PPO actor, mean 0 and s.d. 1, samples the source distribution).
 
-`SelectorBatch` holds N such episodes advancing together on one Avoiding batch environment
-(one batched policy call per chunk boundary, as in deployment); `SelectorEnv` is the
-gymnasium.Env of one episode on top of it, for any RL library. Observation: the policy's own
-state (its normalised observation history, the numbers the policy network reads) followed by
-the target route one-hot (24) and the slot index one-hot (`slots`). With `zero_noise` the
+`SelectorBatch` holds N such episodes advancing together on the task's simulator (one batched
+policy call per chunk boundary, as in deployment); `SelectorEnv` is the gymnasium.Env of one
+episode on top of it, for any RL library. Observation: the policy's own state (its normalised
+observation history, the numbers the policy network reads) followed by the target outcome one-hot
+(over the task's outcome labels, 24 routes on Avoiding; over the targets where the task's set is
+not finite) and the slot index one-hot (`slots`). With `zero_noise` the
 calls a selector sets take fixed values for the draws it does not set (`slfm control
 --source-noise zero`: the handle's mean, or the handle drawn at the uniform 0.5). Streams stay
 keyed by (seed, episode, call, purpose): an episode's free sampling, noise and outcome depend
@@ -30,9 +31,8 @@ import numpy as np
 from slfm_cli.core import rng
 from slfm_cli.core.checkpoint import Checkpoint
 from slfm_cli.core.config import ConfigError
-from tasks.avoiding import AvoidingEnv, route_string
 
-from .control import ALL_ROUTES, NOISE_BOUND, Steering
+from .control import NOISE_BOUND, Steering, TaskEvaluation
 from .rollout import Intervention, Rollouts
 
 
@@ -44,8 +44,8 @@ def handle_steering(ck: Checkpoint) -> Steering:
 class SelectorBatch:
     """N selector episodes on one batch environment; every row decides at the same slots."""
 
-    def __init__(self, ck: Checkpoint, physics, seed: int, every: int = 5, slots: int = 4,
-                 targets: tuple[str, ...] = ALL_ROUTES, zero_noise: bool = False, steering: Steering | None = None):
+    def __init__(self, ck: Checkpoint, bench: TaskEvaluation, seed: int, every: int = 5, slots: int = 4,
+                 targets: tuple[str, ...] | None = None, zero_noise: bool = False, steering: Steering | None = None):
         steering = handle_steering(ck) if steering is None else steering
         if steering.interface != "noise" and not ck.policy.has_handles:
             raise ConfigError(f"method '{ck.cfg.method}' has no handles to select")
@@ -54,12 +54,13 @@ class SelectorBatch:
                               "searches only (exhaustive, cem)")
         if every < 1 or slots < 1:
             raise ConfigError("every and slots must be >= 1")
-        self.ck, self.physics, self.seed, self.every, self.slots = ck, physics, seed, every, slots
+        self.ck, self.bench, self.seed, self.every, self.slots = ck, bench, seed, every, slots
         self.zero_noise, self.steering = zero_noise, steering
-        self.targets = tuple(targets)
+        self.targets = bench.labels if targets is None else tuple(targets)
+        self.labels = self.targets if bench.task.outcome_labels is None else bench.labels  # the target one-hot's
         self.n_handles = ck.policy.n_handles
         self.obs_size = ck.obs_norm.mean.shape[0]  # obs_history x obs_dim, as the policy reads it
-        self.size = self.obs_size + len(ALL_ROUTES) + slots
+        self.size = self.obs_size + len(self.labels) + slots
 
     def action_space(self):
         """Discrete(K) handles, Discrete(M) codebook atoms, or the bounded Box of continuous noise."""
@@ -70,8 +71,8 @@ class SelectorBatch:
 
     def observe(self, state, target_index: np.ndarray, slot: np.ndarray) -> np.ndarray:
         obs = self.ck.obs_norm.encode(state.history.reshape(len(state.history), -1))
-        route = np.zeros((len(obs), len(ALL_ROUTES)))
-        route[np.arange(len(obs)), [ALL_ROUTES.index(self.targets[i]) for i in target_index]] = 1.0
+        route = np.zeros((len(obs), len(self.labels)))
+        route[np.arange(len(obs)), [self.labels.index(self.targets[i]) for i in target_index]] = 1.0
         slots = np.zeros((len(obs), self.slots))
         slots[np.arange(len(obs)), np.minimum(slot, self.slots - 1)] = 1.0
         return np.concatenate([obs, route, slots], axis=1).astype(np.float32)
@@ -85,7 +86,7 @@ class SelectorBatch:
         """Fresh episodes at the start, paused before their first policy call; returns (runner, state,
         target indices)."""
         episodes = np.asarray(episodes, dtype=np.int64)
-        runner = Rollouts(self.ck, self.seed, AvoidingEnv(len(episodes), self.physics))
+        runner = Rollouts(self.ck, self.seed, self.bench.evaluation.make())
         state = runner.initial(episodes)
         return runner, state, self.target_of(episodes) if targets is None else np.asarray(targets)
 
@@ -108,9 +109,9 @@ class SelectorBatch:
         return runner.run(state, intervention=iv, stop_at_call=stop)
 
     def outcome(self, state, target_index: np.ndarray) -> tuple[np.ndarray, list[str]]:
-        routes = [route_string(d) for d in state.env.route_digits]
+        routes = self.bench.outcomes(state.env)
         hit = np.array([r == self.targets[t] for r, t in zip(routes, target_index, strict=True)])
-        return (hit & state.env.success).astype(np.float64), routes
+        return (hit & self.bench.success(state.env)).astype(np.float64), routes
 
 
 class SelectorEnv(gym.Env):
@@ -121,13 +122,13 @@ class SelectorEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, ck: Checkpoint, physics, seed: int = 0, every: int = 5, slots: int = 4,
-                 targets: tuple[str, ...] = ALL_ROUTES, episodes: tuple[int, int] = (0, 1_000_000),
+    def __init__(self, ck: Checkpoint, bench: TaskEvaluation, seed: int = 0, every: int = 5, slots: int = 4,
+                 targets: tuple[str, ...] | None = None, episodes: tuple[int, int] = (0, 1_000_000),
                  zero_noise: bool = False, steering: Steering | None = None):
         super().__init__()
         if not 0 <= episodes[0] < episodes[1]:
             raise ConfigError(f"episodes must be a range [A, B) with 0 <= A < B, got {episodes}")
-        self.batch = SelectorBatch(ck, physics, seed, every, slots, targets, zero_noise, steering)
+        self.batch = SelectorBatch(ck, bench, seed, every, slots, targets, zero_noise, steering)
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (self.batch.size,), np.float32)
         self.action_space = self.batch.action_space()
         self.episodes = episodes
@@ -163,5 +164,5 @@ class SelectorEnv(gym.Env):
         if done:
             reward_arr, routes = self.batch.outcome(self._state, self._target)
             reward = float(reward_arr[0])
-            info = {"route": routes[0], "success": bool(self._state.env.success[0])}
+            info = {"route": routes[0], "success": bool(self.batch.bench.success(self._state.env)[0])}
         return self.batch.observe(self._state, self._target, self._slot)[0], reward, done, False, info

@@ -27,7 +27,7 @@ import pandas as pd
 from slfm_cli.core.checkpoint import Checkpoint
 from slfm_cli.core.config import ConfigError
 
-from .control import NO_PATH, ControlConfig, control, row_plans, steering_for
+from .control import NO_PATH, ControlConfig, TaskEvaluation, control, row_plans, steering_for
 from .rollout import RolloutState
 from .selector import SelectorBatch
 
@@ -187,7 +187,8 @@ def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, s
     return accuracy(), epoch
 
 
-def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, warm_start: str = "exhaustive"):
+def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: TaskEvaluation,
+                   warm_start: str = "exhaustive"):
     """(per-target table, the trained SB3 model, timing); see the module docstring."""
     import time
 
@@ -196,9 +197,11 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
     sb3, _ = _sb3()
     t0 = time.perf_counter()
     steering = steering_for(ck, cfg)
-    batch = SelectorBatch(ck, physics, cfg.seed, cfg.every, cfg.slots, zero_noise=cfg.source_noise == "zero",
-                          steering=steering)
-    open_loop = control(ck, ControlConfig(**{**cfg.to_dict(), "search": warm_start}), physics)
+    # PPO trains on targets drawn from every outcome label (where the task's set is finite), whatever it is scored on
+    batch = SelectorBatch(ck, bench, cfg.seed, cfg.every, cfg.slots,
+                          targets=None if bench.task.outcome_labels is not None else cfg.targets,
+                          zero_noise=cfg.source_noise == "zero", steering=steering)
+    open_loop = control(ck, ControlConfig(**{**cfg.to_dict(), "search": warm_start}), bench)
     t_search = time.perf_counter() - t0
     elites = {row.target: _elite_actions(steering, row) for row in open_loop.itertuples()}
     fit = np.arange(*cfg.fit_episodes)
@@ -241,7 +244,8 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, physics, 
                      "open_loop_test_success": base["test_success"], "open_loop_fit_success": base["fit_success"],
                      "warm_start_test_success": float(warm_reward.mean()),
                      "schedule": "closed loop", "test_success": float(reward.mean()),
-                     "fit_success": float(fit_reward.mean()), "test_routes": pd.Series(routes).value_counts().to_json(),
+                     "fit_success": float(fit_reward.mean()),
+                     bench.histogram_column: pd.Series(routes).value_counts().to_json(),
                      "test_hits": (reward > 0).tolist(), "handle_schedule": None, "noise_schedule": None,
                      "budget_candidates": None, "budget_fit_success": None, "budget_test_success": None,
                      **NO_PATH})  # the open-loop schedule's path is not the selector's

@@ -19,6 +19,13 @@ import torch
 from slfm_cli.core.checkpoint import Checkpoint
 from slfm_cli.core.config import ConfigError
 from slfm_cli.core.policy import FlowPolicy
+from slfm_cli.core.tables import FLOAT, INT, STR, TableSchema
+
+# The per-state table (`TASK_sources`), for every task alike.
+SOURCES_SCHEMA = TableSchema(
+    {"method": STR, "seed": INT, "state": INT, "handle_a": INT, "handle_b": INT, "pi_entropy": FLOAT,
+     "sigma_a": FLOAT, "sigma_b": FLOAT, "mean_gap": FLOAT, "handle_shift_rms": FLOAT, "noise_shift_rms": FLOAT,
+     "lift_gap": FLOAT}, ("method", "seed", "state", "handle_a", "handle_b"))
 
 
 def state_rows(n_rows: int, n_states: int) -> np.ndarray:

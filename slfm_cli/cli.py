@@ -207,7 +207,7 @@ def _video_after_run(table: Path, checkpoint: Path | None, n: int, data, progres
     from tasks.scenes import RenderError
 
     ids = f"0-{n - 1}"
-    if table_kind(table) in ("avoiding_interventions", "pusht_interventions"):  # the first n states of the first rule
+    if (table_kind(table) or "").endswith("_interventions"):  # the first n states of the first rule
         df, _ = read_table(table)
         if df.empty:
             typer.echo("no matched states: no video rendered", err=True)
@@ -220,17 +220,6 @@ def _video_after_run(table: Path, checkpoint: Path | None, n: int, data, progres
         _fail(f"the tables are written; rendering their videos failed: {exc}")
     for files in written:
         typer.echo(f"wrote {files['mp4']}")
-
-
-def _avoiding_physics(cfg, backend: str | None, l3_radius: float | None, allow_backend_change: bool,
-                      data: Path | None):
-    """The physics an Avoiding evaluation of cfg's checkpoint runs on, and the tag suffix naming it."""
-    from tasks.avoiding import evaluation_backend, make_physics
-
-    name, radius = evaluation_backend(cfg.env.backend, cfg.env.l3_radius, backend, l3_radius, allow_backend_change)
-    trained = "pointmass" if cfg.env.backend == "auto" else cfg.env.backend
-    suffix = ("" if name == trained else f"-on-{name}") + ("" if radius == cfg.env.l3_radius else f"-r{radius:g}")
-    return make_physics(name, radius, data), suffix
 
 
 @app.command()
@@ -305,8 +294,8 @@ def deploy(
     paths: Annotated[int, typer.Option(help="crossing: integration paths kept per handle (>= 0).")] = 48,
     episodes: Annotated[int | None, typer.Option(
         help=f"avoiding / pusht: rollouts (1 to {MAX_EPISODES}; default 480 / 50).")] = None,
-    first_seed: Annotated[int, typer.Option(
-        help="pusht: reset seed of test episode 0 (Diffusion Policy's test seeds start at 100000).")] = 100_000,
+    first_seed: Annotated[int | None, typer.Option(
+        help="pusht: reset seed of test episode 0 (default 100000: Diffusion Policy's test seeds).")] = None,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
     task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
     trajectories: Annotated[bool, typer.Option(help="avoiding: also write per-step positions.")] = True,
@@ -337,7 +326,8 @@ def deploy(
             raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
         if seed is not None:
             check_seed(seed, "--seed")
-        check_seed(first_seed, "--first-seed")
+        if first_seed is not None:
+            check_seed(first_seed, "--first-seed")
         from tasks.registry import load_checkpoint
 
         ck = load_checkpoint(checkpoint, expect_task=task)
@@ -352,58 +342,52 @@ def deploy(
         # draw) and are committed as one unit (see commit_tables)
         extra = {"checkpoint": str(checkpoint), "eval_seed": eval_seed, "deployment": ck_mod.new_run_id(cfg),
                  **ck_mod.training_provenance(ck)}
-        if cfg.task == "crossing":
-            from protocols.crossing_eval import sample_crossing
+        from tasks.registry import get_task
 
+        t = get_task(cfg.task)
+        if not t.simulated:
+            given = _evaluation_options(backend, l3_radius, allow_backend_change, first_seed)
+            if given:
+                raise ConfigError(f"{', '.join(given)}: task '{t.name}' has no simulator to evaluate on")
             out = _output_dir(out, "--out")
-            table, path_table = sample_crossing(ck, eval_seed, samples, min(paths, samples))
-            commit_tables(out, f"deploy-crossing-{tag}", [
-                (table, f"crossing_samples-{tag}.parquet", "crossing_samples", cfg.to_dict(), extra),
-                (path_table, f"crossing_paths-{tag}.parquet", "crossing_paths", cfg.to_dict(), extra)])
-            typer.echo(f"wrote {len(table)} samples to {out}")
-            if video:  # the crossing diagnostic has one clip: its integration paths
-                _video_after_run(out / f"crossing_samples-{tag}.parquet", None, 1, data, progress)
-        elif cfg.task == "pusht":
-            from protocols.deploy_pusht import deploy_pusht
-            from tasks.pusht import simulator_version
+            tables = t.sample(ck, eval_seed, samples, min(paths, samples))
+            commit_tables(out, f"deploy-{t.name}-{tag}", [
+                (df, f"{t.name}_{part}-{tag}.parquet", f"{t.name}_{part}", cfg.to_dict(), extra)
+                for part, df in tables.items()])
+            first_part = next(iter(tables))
+            typer.echo(f"wrote {len(tables[first_part])} {first_part} to {out}")
+            if video:  # a sampling task has one clip: its integration paths
+                _video_after_run(out / f"{t.name}_{first_part}-{tag}.parquet", None, 1, data, progress)
+            return
+        from protocols.deploy import deploy as run_deploy
 
-            n = 50 if episodes is None else episodes
-            if backend is not None and backend != "gym-pusht":
-                raise ConfigError(f"PushT runs on gym-pusht only, not --backend {backend}")
-            tag += "" if first_seed == 100_000 else f"-t{first_seed}"
+        n = t.default_episodes if episodes is None else episodes
+        options = {"backend": backend, "l3_radius": l3_radius, "allow_backend_change": allow_backend_change,
+                   "first_seed": first_seed}
+        with t.evaluation(cfg, options, data) as evaluation:
+            tag += evaluation.tag
             out = _output_dir(out, "--out")
-            episodes_df, steps_df, timing = deploy_pusht(ck, eval_seed, n, first_seed, keep_trajectories=trajectories)
-            extra.update(timing=timing, backend="gym-pusht", simulator=simulator_version(), first_seed=first_seed)
-            _commit_deployment(out, f"deploy-pusht-{tag}", cfg.to_dict(), extra,
-                               (episodes_df, f"pusht_episodes-{tag}.parquet", "pusht_episodes"),
-                               (steps_df, f"pusht_steps-{tag}.parquet", "pusht_steps"))
-            typer.echo(f"{n} episodes: mean max coverage {episodes_df.max_coverage.mean():.3f}, success "
-                       f"{episodes_df.success.mean():.3f}; {timing['total_s']:.1f} s -> {out}")
-            if video:
-                _video_after_run(out / f"pusht_episodes-{tag}.parquet", None, min(video, n), data, progress)
-        else:
-            episodes = 480 if episodes is None else episodes
-            from protocols.deploy import deploy_avoiding
-
-            physics, suffix = _avoiding_physics(cfg, backend, l3_radius, allow_backend_change, data)
-            tag += suffix
-            try:
-                out = _output_dir(out, "--out")
-                episodes_df, steps_df, timing = deploy_avoiding(ck, eval_seed, episodes, physics, progress=progress,
-                                                                keep_trajectories=trajectories)
-            finally:
-                physics.close()
-            extra.update(timing=timing, backend=physics.name, l3_radius=physics.l3_radius)
-            _commit_deployment(out, f"deploy-avoiding-{tag}", cfg.to_dict(), extra,
-                               (episodes_df, f"avoiding_episodes-{tag}.parquet", "avoiding_episodes"),
-                               (steps_df, f"avoiding_steps-{tag}.parquet", "avoiding_steps"))
-            typer.echo(f"{episodes} episodes: success {episodes_df.success.mean():.3f}; "
-                       f"{timing['total_s']:.1f} s -> {out}")
-            if video:
-                _video_after_run(out / f"avoiding_episodes-{tag}.parquet", None, min(video, episodes), data,
-                                 progress)
+            episodes_df, steps_df, timing = run_deploy(ck, t, evaluation, eval_seed, n, progress=progress,
+                                                       keep_trajectories=trajectories)
+        extra.update(timing=timing, **evaluation.meta)
+        _commit_deployment(out, f"deploy-{t.name}-{tag}", cfg.to_dict(), extra,
+                           (episodes_df, f"{t.name}_episodes-{tag}.parquet", f"{t.name}_episodes"),
+                           (steps_df, f"{t.name}_steps-{tag}.parquet", f"{t.name}_steps"))
+        metrics = "".join(f", mean {m.replace('_', ' ')} {episodes_df[m].mean():.3f}" for m in t.metrics
+                          if m in episodes_df and episodes_df[m].dtype.kind == "f")
+        typer.echo(f"{n} episodes: success {episodes_df.success.mean():.3f}{metrics}; {timing['total_s']:.1f} s "
+                   f"-> {out}")
+        if video:
+            _video_after_run(out / f"{t.name}_episodes-{tag}.parquet", None, min(video, n), data, progress)
     except _known_errors() as exc:
         _fail(str(exc))
+
+
+def _evaluation_options(backend, l3_radius, allow_backend_change, first_seed) -> list[str]:
+    """The evaluation options given (their CLI names)."""
+    return [name for name, value in (("--backend", backend), ("--l3-radius", l3_radius),
+                                     ("--allow-backend-change", allow_backend_change), ("--first-seed", first_seed))
+            if value not in (None, False)]
 
 
 def _commit_deployment(out: Path, unit: str, config: dict, extra: dict, episodes, steps) -> None:
@@ -426,30 +410,32 @@ def _commit_deployment(out: Path, unit: str, config: dict, extra: dict, episodes
 
 @app.command()
 def intervene(
-    checkpoint: Annotated[Path, typer.Option(help="Avoiding checkpoint file or run folder.")],
+    checkpoint: Annotated[Path, typer.Option(help="Checkpoint file or run folder of a simulated task.")],
     out: Annotated[Path, typer.Option(help="Folder for the per-pair table.", **OutOpt)],
     pairs: Annotated[str, typer.Option(help="'all' (every unordered pair) or a list like 0-1,2-3.")] = "all",
     window: Annotated[int, typer.Option(help="Policy calls the intervention lasts.")] = 5,
-    states: Annotated[int | None, typer.Option(help="Matched decision states (default avoiding 64, pusht 50).")
-                      ] = None,
+    states: Annotated[int | None, typer.Option(
+        help="Matched decision states per rule (default: the task's, avoiding 64, pusht 50).")] = None,
     entropy_threshold: Annotated[float | None, typer.Option(
-        help="Decision call: entropy of pi(.|s) at least this fraction of ln K (default: band 0.5, depth 0).")
-                                 ] = None,
-    candidates: Annotated[int, typer.Option(help="Free episodes searched for states (0 = 4 x --states).")] = 0,
-    chunk: Annotated[int | None, typer.Option(help="Matched states per resumable part (default 40, pusht 10).")
-                     ] = None,
+        help="Decision call: entropy of pi(.|s) at least this fraction of ln K (default: the task's rule family's; "
+             "avoiding band 0.5, depth 0).")] = None,
+    candidates: Annotated[int, typer.Option(
+        help="Free episodes searched for states (0 = the task's multiple of --states: avoiding 4, pusht 2).")] = 0,
+    chunk: Annotated[int | None, typer.Option(
+        help="Matched states per resumable part (default: the task's, avoiding 40, pusht 10).")] = None,
     seed: Annotated[int | None, typer.Option(help="Evaluation seed; default the training seed.")] = None,
-    decision: Annotated[str, typer.Option(
-        help="Decision rule: band (first call in the pre-obstacle band) | depth (first call past each --depths y).")
-                        ] = "band",
-    depths: Annotated[str, typer.Option(help="--decision depth: increasing y values, e.g. -0.25,-0.05,0.2.")] = "",
+    decision: Annotated[str | None, typer.Option(
+        help="avoiding: band (first call in the pre-obstacle band; default) | depth (first call past each --depths "
+             "y).")] = None,
+    depths: Annotated[str | None, typer.Option(help="avoiding, --decision depth: increasing y values, e.g. "
+                                                    "-0.25,-0.05,0.2.")] = None,
     min_prefix_calls: Annotated[int, typer.Option(help="Decision call index at least this (any rule).")] = 0,
-    task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task (avoiding | pusht).")
-                    ] = None,
-    near: Annotated[float, typer.Option(
-        help="pusht: decision call = first call with the agent this close (px) to the T, before any contact.")
-                    ] = 60.0,
-    first_seed: Annotated[int, typer.Option(help="pusht: reset seed of candidate episode 0.")] = 100_000,
+    task: Annotated[str | None, typer.Option(help="Refuse a checkpoint of another task.")] = None,
+    near: Annotated[float | None, typer.Option(
+        help="pusht: decision call = first call with the agent this close (px) to the T, before any contact "
+             "(default 60).")] = None,
+    first_seed: Annotated[int | None, typer.Option(help="pusht: reset seed of candidate episode 0 (default 100000).")
+                          ] = None,
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -459,65 +445,47 @@ def intervene(
 ) -> None:
     """Same-prefix counterfactual protocol: branch matched states by handle (or noise) for --window calls."""
     _check_video(video)
-    if task is not None and task not in ("avoiding", "pusht"):
-        _fail(f"--task must be avoiding or pusht for intervene, got '{task}'")
     try:
+        from protocols.intervene import InterveneConfig, parse_pairs
+        from protocols.intervene import intervene as run_intervene
         from slfm_cli.core import checkpoint as ck_mod
-        from tasks.registry import load_checkpoint
+        from slfm_cli.core.config import ConfigError, check_seed
+        from tasks.registry import get_task, load_checkpoint
 
         ck = load_checkpoint(checkpoint, expect_task=task)
-        if ck.cfg.task not in ("avoiding", "pusht"):
+        t = get_task(ck.cfg.task)
+        if not t.simulated:
             raise ck_mod.CheckpointError(f"checkpoint {ck_mod.model_path(checkpoint)} was trained on task "
-                                         f"'{ck.cfg.task}', not 'avoiding'")
-    except _known_errors() as exc:
-        _fail(str(exc))
-    if ck.cfg.task == "pusht":
-        avoiding_only = {"--entropy-threshold": entropy_threshold is not None, "--decision": decision != "band",
-                         "--depths": depths != "", "--backend": backend is not None,
-                         "--l3-radius": l3_radius is not None, "--allow-backend-change": allow_backend_change}
-        given = [name for name, changed in avoiding_only.items() if changed]
-        if given:
-            _fail(f"{', '.join(given)}: Avoiding options; a PushT checkpoint takes --near and --first-seed")
-        target = _intervene_pusht(ck, out, pairs, window, 50 if states is None else states, near, candidates,
-                                  10 if chunk is None else chunk, seed, first_seed, min_prefix_calls, progress)
-        if video:
-            _video_after_run(Path(target), checkpoint, video, data, progress)
-        return
-    states = 64 if states is None else states
-    chunk = 40 if chunk is None else chunk
-    try:
-        from slfm_cli.core.config import ConfigError, check_seed
-        from tasks.avoiding import MAX_STEPS
-
-        if not 1 <= window <= MAX_STEPS:
-            raise ConfigError(f"--window must lie in [1, {MAX_STEPS}] (policy calls)")
-        if not 0 <= min_prefix_calls < MAX_STEPS:
-            raise ConfigError(f"--min-prefix-calls must lie in [0, {MAX_STEPS})")
+                                         f"'{t.name}', which has no simulator to branch in")
+        protocol = t.protocol({"decision": decision, "depths": depths, "near": near})
+        states = protocol.n_states if states is None else states
+        chunk = protocol.chunk if chunk is None else chunk
         if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
             raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
         if entropy_threshold is not None and not 0.0 <= entropy_threshold <= 1.0:
             raise ConfigError("--entropy-threshold must lie in [0, 1]")
         if seed is not None:
             check_seed(seed, "--seed")
-        from protocols.intervene import parse_depths
-
-        depth_list = parse_depths(depths, decision)
-        from protocols.intervene import InterveneConfig, parse_pairs
-        from protocols.intervene import intervene as run_intervene
-
+        if first_seed is not None:
+            check_seed(first_seed, "--first-seed")
         eval_seed = ck.cfg.seed if seed is None else seed
-        cfg = InterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window,
-                              n_states=states, entropy_threshold=entropy_threshold, candidates=candidates,
-                              chunk=chunk, seed=eval_seed, decision=decision, depths=depth_list,
-                              min_prefix_calls=min_prefix_calls)
-        tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
-        tag += "" if decision == "band" else f"-{decision}"  # one table per decision rule family
-        physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
-        try:
+        options = {"backend": backend, "l3_radius": l3_radius, "allow_backend_change": allow_backend_change,
+                   "first_seed": first_seed}
+        with t.evaluation(ck.cfg, options, data) as evaluation:
+            if not 1 <= window <= evaluation.horizon:
+                raise ConfigError(f"--window must lie in [1, {evaluation.horizon}] (policy calls)")
+            if not 0 <= min_prefix_calls < evaluation.horizon:
+                raise ConfigError(f"--min-prefix-calls must lie in [0, {evaluation.horizon})")
+            cfg = InterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window, n_states=states,
+                                  entropy_threshold=protocol.entropy_threshold if entropy_threshold is None
+                                  else entropy_threshold, candidates=candidates, chunk=chunk, seed=eval_seed,
+                                  min_prefix_calls=min_prefix_calls,
+                                  task_options={**protocol.options, **({"first_seed": evaluation.meta["first_seed"]}
+                                                                       if "first_seed" in evaluation.meta else {})})
+            tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
+            tag += protocol.tag + evaluation.tag  # one table per decision rule family and evaluation setting
             out = _output_dir(out, "--out")
-            target, timing = run_intervene(ck, cfg, out, tag + suffix, physics, progress=progress)
-        finally:
-            physics.close()
+            target, timing = run_intervene(ck, t, cfg, protocol, evaluation, out, tag, progress=progress)
     except _known_errors() as exc:
         _fail(str(exc))
     for label in timing.get("rules_without_states", []):
@@ -551,10 +519,8 @@ def sources(
         require_handles(ck)  # before the dataset is read
         dataset = get_task(ck.cfg.task).dataset(ck.cfg, data)
         table = source_pairs(ck, dataset.obs, state_rows(len(dataset), states))
-        if ck.cfg.task == "avoiding":  # the backend the checkpoint was trained for labels its report rows
-            from tasks.avoiding import evaluation_backend
-
-            table["backend"], table["l3_radius"] = evaluation_backend(ck.cfg.env.backend, ck.cfg.env.l3_radius)
+        for name, value in get_task(ck.cfg.task).trained_setting(ck.cfg).items():  # labels its report rows
+            table[name] = value
         target = _output_dir(out, "--out") / f"{ck.cfg.task}_sources-{ck.cfg.method}-s{ck.cfg.seed}.parquet"
         from slfm_cli.core.checkpoint import training_provenance
 
@@ -565,35 +531,6 @@ def sources(
     ratio = (table.handle_shift_rms / table.noise_shift_rms).mean()
     typer.echo(f"{table.state.nunique()} states x {len(table) // table.state.nunique()} pairs: handle shift / noise "
                f"shift {ratio:.3f} -> {target}")
-
-
-def _intervene_pusht(ck, out, pairs, window, states, near, candidates, chunk, seed, first_seed,
-                     min_prefix_calls, progress) -> Path:
-    try:
-        from protocols.intervene import parse_pairs
-        from protocols.intervene_pusht import PushTInterveneConfig, check_config, intervene_pusht
-        from slfm_cli.core.config import ConfigError, check_seed
-
-        if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
-            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
-        if not 0 <= min_prefix_calls < 300:
-            raise ConfigError("--min-prefix-calls must lie in [0, 300)")
-        if seed is not None:
-            check_seed(seed, "--seed")
-        check_seed(first_seed, "--first-seed")
-        eval_seed = ck.cfg.seed if seed is None else seed
-        cfg = PushTInterveneConfig(pairs=parse_pairs(pairs, ck.cfg.model.n_handles), window=window,
-                                   n_states=states, near=near, candidates=candidates, chunk=chunk, seed=eval_seed,
-                                   first_seed=first_seed, min_prefix_calls=min_prefix_calls)
-        check_config(cfg)
-        tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
-        tag += "" if first_seed == 100_000 else f"-t{first_seed}"
-        out = _output_dir(out, "--out")
-        target, timing = intervene_pusht(ck, cfg, out, tag, progress=progress)
-    except _known_errors() as exc:
-        _fail(str(exc))
-    typer.echo(f"wrote {target} ({timing['total_s']:.1f} s)")
-    return Path(target)
 
 
 @app.command()
@@ -655,9 +592,11 @@ def replay(
 
 @app.command()
 def control(
-    checkpoint: Annotated[Path, typer.Option(help="Avoiding run folder or model.safetensors (frozen policy).")],
-    out: Annotated[Path, typer.Option(help="Folder for avoiding_control-METHOD-sSEED.parquet.", **OutOpt)],
-    targets: Annotated[str, typer.Option(help="'all' (24 routes) or a list like 012,101.")] = "all",
+    checkpoint: Annotated[Path, typer.Option(help="Run folder or model.safetensors of a simulated task (frozen "
+                                                  "policy).")],
+    out: Annotated[Path, typer.Option(help="Folder for TASK_control-METHOD-sSEED.parquet.", **OutOpt)],
+    targets: Annotated[str, typer.Option(
+        help="'all' (the task's outcome labels: Avoiding's 24 routes) or a list like 012,101.")] = "all",
     every: Annotated[int, typer.Option(help="Policy calls per handle slot.")] = 5,
     slots: Annotated[int, typer.Option(help="Handle slots from the start (free sampling after them).")] = 4,
     search: Annotated[str | None, typer.Option(
@@ -689,6 +628,8 @@ def control(
     atoms: Annotated[int | None, typer.Option(
         help="--noise-space codebook: atoms M (default 4, the paper's K: as many bits per slot as the handle).")
                      ] = None,
+    first_seed: Annotated[int | None, typer.Option(help="pusht: reset seed of stream episode 0 (default 100000).")
+                          ] = None,
     backend: BackendOpt = None,
     l3_radius: L3RadiusOpt = None,
     allow_backend_change: AllowChangeOpt = False,
@@ -708,6 +649,7 @@ def control(
             SEARCHES,
             SOURCE_NOISE,
             ControlConfig,
+            TaskEvaluation,
             free_baseline,
             parse_range,
             parse_targets,
@@ -733,15 +675,18 @@ def control(
         if fit[0] < test[1] and test[0] < fit[1]:
             raise ConfigError(f"--fit-episodes {fit_episodes} and --test-episodes {test_episodes} overlap: the "
                               "test streams must be held out")
-        route_list = parse_targets(targets)
         if interface is not None and interface not in INTERFACES:
             raise ConfigError(f"--interface must be one of {', '.join(INTERFACES)}, got '{interface}'")
         if interface in (None, "handle") and (noise_space is not None or atoms is not None):
             raise ConfigError("--noise-space and --atoms describe the noise a selector sets: they need --interface "
                               "noise or both")
-        from tasks.registry import load_checkpoint
+        from tasks.registry import get_task, load_checkpoint
 
-        ck = load_checkpoint(checkpoint, expect_task="avoiding")
+        ck = load_checkpoint(checkpoint)
+        t = get_task(ck.cfg.task)
+        if not t.simulated:
+            raise ConfigError(f"task '{t.name}' has no simulator: there are no outcomes to control")
+        route_list = parse_targets(targets, t)
         steered = interface is not None or ck.policy.has_handles
         if not steered:
             given = [name for name, value in (("--search", search), ("--source-noise", source_noise != "stream"))
@@ -759,27 +704,29 @@ def control(
                             fit_episodes=fit, test_episodes=test, population=population, elites=elites,
                             iterations=iterations, seed=eval_seed, source_noise=source_noise, interface=interface,
                             noise_space=space, atoms=n_atoms)
-        physics, suffix = _avoiding_physics(ck.cfg, backend, l3_radius, allow_backend_change, data)
-        try:
+        options = {"backend": backend, "l3_radius": l3_radius, "allow_backend_change": allow_backend_change,
+                   "first_seed": first_seed}
+        with t.evaluation(ck.cfg, options, data) as evaluation:
+            bench = TaskEvaluation(t, evaluation)
             out = _output_dir(out, "--out")
             from slfm_cli.core.checkpoint import training_provenance
 
-            extra = {"control": cfg.to_dict(), "checkpoint": str(checkpoint), **training_provenance(ck)}
+            extra = {"control": cfg.to_dict(), "checkpoint": str(checkpoint), **training_provenance(ck),
+                     **evaluation.meta}
             if search == "ppo":
                 from protocols.selector_ppo import PPOConfig, train_selector
 
                 ppo = PPOConfig(timesteps=ppo_steps, n_envs=ppo_envs)
-                table, _, timing = train_selector(ck, cfg, ppo, physics, warm_start)
+                table, _, timing = train_selector(ck, cfg, ppo, bench, warm_start)
                 extra.update(ppo=ppo.to_dict(), timing=timing)
             else:
-                table = run_control(ck, cfg, physics) if steered else free_baseline(ck, cfg, physics)
-        finally:
-            physics.close()
-        table.insert(0, "l3_radius", physics.l3_radius)
-        table.insert(0, "backend", physics.name)
+                table = run_control(ck, cfg, bench) if steered else free_baseline(ck, cfg, bench)
+        for name, value in reversed(list(evaluation.protocol_columns.items())):
+            table.insert(0, name, value)
         table.insert(0, "seed", ck.cfg.seed)
         table.insert(0, "method", ck.cfg.method)
-        tag = f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}") + suffix
+        tag = (f"{ck.cfg.method}-s{ck.cfg.seed}" + ("" if eval_seed == ck.cfg.seed else f"-e{eval_seed}")
+               + evaluation.tag)
         # one table per search and schedule shape, so runs of another kind never overwrite the default's
         tag += "" if search in (None, "exhaustive") or search == default_search else f"-{search}"
         tag += ("" if every == 5 else f"-every{every}") + ("" if slots == 4 else f"-slots{slots}")
@@ -789,7 +736,7 @@ def control(
         tag += "" if n_atoms in (0, DEFAULT_ATOMS) else f"-m{n_atoms}"
         # the fit streams decide the in-sample form (one stream, 16, ...): each its own table
         tag += "" if fit == (0, 16) or not steered else f"-fit{fit[0]}-{fit[1] - 1}"
-        target = write_table(table, out / f"avoiding_control-{tag}.parquet", "avoiding_control", ck.cfg.to_dict(),
+        target = write_table(table, out / f"{t.name}_control-{tag}.parquet", f"{t.name}_control", ck.cfg.to_dict(),
                              extra)
     except _known_errors() as exc:
         _fail(str(exc))
@@ -818,24 +765,20 @@ def _check_sweep_protocol(task: str, states: int, window: int, depths: str | Non
                           entropy_threshold: float | None) -> None:
     """The options a sweep forwards to `slfm intervene`, checked as it checks them, before any training."""
     from slfm_cli.core.config import ConfigError
+    from tasks.registry import get_task
 
-    if task == "pusht":
-        from tasks.pusht import MAX_STEPS
-
-        given = [name for name, value in (("--intervene-depths", depths),
-                                          ("--intervene-entropy-threshold", entropy_threshold)) if value is not None]
-        if given:
-            raise ConfigError(f"{', '.join(given)}: Avoiding options of the protocol; --task pusht takes neither")
-    else:
-        from protocols.intervene import parse_depths
-        from tasks.avoiding import MAX_STEPS
-
-        if depths is not None:
-            parse_depths(depths, "depth")
+    t = get_task(task)
+    if states and not t.simulated:
+        raise ConfigError(f"--intervene-states: task '{t.name}' has no simulator to branch in")
+    if t.simulated:
+        try:
+            t.protocol({"decision": None if depths is None else "depth", "depths": depths})
+        except ConfigError as exc:
+            raise ConfigError(f"--intervene-depths: {exc}") from None
     if not 0 <= states <= 100_000:
         raise ConfigError(f"--intervene-states must lie in [0, 100000] (0 = no protocol), got {states}")
-    if not 1 <= window <= MAX_STEPS:
-        raise ConfigError(f"--intervene-window must lie in [1, {MAX_STEPS}] (policy calls)")
+    if not 1 <= window <= t.horizon:
+        raise ConfigError(f"--intervene-window must lie in [1, {t.horizon}] (policy calls)")
     if entropy_threshold is not None and not 0.0 <= entropy_threshold <= 1.0:
         raise ConfigError(f"--intervene-entropy-threshold must lie in [0, 1], got {entropy_threshold:g}")
 
@@ -891,7 +834,9 @@ def sweep(
             except ValueError:
                 raise ConfigError(f"{option} must be comma-separated integers, got '{text}'") from None
 
-        episodes = episodes if episodes is not None else 50 if task == "pusht" else 480
+        from tasks.registry import get_task
+
+        episodes = episodes if episodes is not None else get_task(task).default_episodes
         names, protocol = names_of(methods), names_of(intervene_methods)
         unknown = [m for m in names + protocol if m not in registered]
         if unknown or not names:
@@ -987,8 +932,7 @@ def report(
     typer.echo(text)
 
 
-VIDEO_KINDS = ("avoiding_steps", "avoiding_episodes", "pusht_steps", "pusht_episodes", "avoiding_interventions",
-               "pusht_interventions", "avoiding_control", "crossing_paths", "crossing_samples")
+VIDEO_KINDS = ("episodes", "steps", "interventions", "control", "samples", "paths")  # of a task's tables
 
 
 @app.command()
@@ -1038,57 +982,54 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
     from protocols.render import check_table_checkpoint, parse_ids, render_branches, render_episodes
     from slfm_cli.core.config import ConfigError
     from slfm_cli.core.tables import read_table, table_kind
+    from tasks.registry import get_task
     from tasks.scenes import choose_gl_backend
 
     if not table.is_file():
         raise ConfigError(f"table not found (or not a file): {table}")
     kind = table_kind(table)
-    if kind not in VIDEO_KINDS:
-        raise ConfigError(f"{table} is not a table slfm renders ({kind or 'no slfm metadata'}; renders "
-                          f"{', '.join(VIDEO_KINDS)})")
+    task_name, _, what = (kind or "").rpartition("_")
+    if not task_name or what not in VIDEO_KINDS:
+        raise ConfigError(f"{table} is not a table slfm renders ({kind or 'no slfm metadata'}; renders a task's "
+                          f"{', '.join(VIDEO_KINDS)} tables)")
+    t = get_task(task_name)
+    if (what in ("samples", "paths")) == t.simulated:
+        raise ConfigError(f"{table} is not a table slfm renders (task '{t.name}' writes no {what} table)")
     choose_gl_backend()
     out_dir = _output_dir(table.parent / "videos" if out is None else out, "--out", written=("*.mp4", "*.png"))
-    task, what = kind.split("_", 1)
     stem = table.name.removesuffix(".parquet")
     if not stem.startswith(f"{kind}-") or stem == f"{kind}-":
         raise ConfigError(f"{table.name}: a {kind} table is named {kind}-TAG.parquet (as slfm wrote it), which names "
                           "the run's other tables")
     tag = stem.split("-", 1)[1]
+    if not t.simulated:
+        from protocols.render import render_crossing
+
+        paths_path = table.with_name(f"{t.name}_paths-{tag}.parquet")
+        if not paths_path.is_file():
+            raise ConfigError(f"{paths_path} not found: the video draws the deployment's paths table")
+        paths_df, _ = read_table(paths_path)
+        return render_crossing(paths_df, out_dir, f"{t.name}-{tag}", opts, progress)
     if what in ("interventions", "control"):
         if checkpoint is None:
             raise ConfigError(f"rendering a {what} table needs --checkpoint (the run that made it)")
-        from tasks.avoiding import make_physics
         from tasks.registry import load_checkpoint
 
         df, meta = read_table(table)
-        ck = load_checkpoint(checkpoint, expect_task=task)
+        ck = load_checkpoint(checkpoint, expect_task=t.name)
         check_table_checkpoint(ck, meta, table)
         if df.empty:
             raise ConfigError(f"{table} has no rows to render")
-        if task == "pusht":
-            return render_branches(ck, df, meta["intervene"], None, parse_ids(states, "--states"), rule, out_dir,
-                                   f"branches-{tag}", opts, progress)
-        physics = make_physics(str(df.backend.iloc[0]), float(df.l3_radius.iloc[0]), data)
-        try:
+        with t.evaluation(ck.cfg, t.stored_evaluation(meta, df), data) as evaluation:
             if what == "control":
                 from protocols.render import render_control
 
-                wanted = None if targets.strip() == "all" else [t.strip() for t in targets.split(",") if t.strip()]
-                return render_control(ck, df, meta, physics, wanted, out_dir, f"control-{tag}", opts, progress)
-            return render_branches(ck, df, meta["intervene"], physics, parse_ids(states, "--states"), rule,
+                wanted = None if targets.strip() == "all" else [x.strip() for x in targets.split(",") if x.strip()]
+                return render_control(ck, t, evaluation, df, meta, wanted, out_dir, f"control-{tag}", opts, progress)
+            return render_branches(ck, t, evaluation, df, meta["intervene"], parse_ids(states, "--states"), rule,
                                    out_dir, f"branches-{tag}", opts, progress)
-        finally:
-            physics.close()
-    if task == "crossing":
-        from protocols.render import render_crossing
-
-        paths_path = table.with_name(f"crossing_paths-{tag}.parquet")
-        if not paths_path.is_file():
-            raise ConfigError(f"{paths_path} not found: the crossing video draws the deployment's paths table")
-        paths_df, _ = read_table(paths_path)
-        return render_crossing(paths_df, out_dir, f"crossing-{tag}", opts, progress)
-    steps_path = table.with_name(f"{task}_steps-{tag}.parquet")
-    episodes_path = table.with_name(f"{task}_episodes-{tag}.parquet")
+    steps_path = table.with_name(f"{t.name}_steps-{tag}.parquet")
+    episodes_path = table.with_name(f"{t.name}_episodes-{tag}.parquet")
     if not steps_path.is_file():
         raise ConfigError(f"{steps_path} not found: a video of free episodes needs the deployment's per-step "
                           "table (deploy with --trajectories)")
@@ -1096,17 +1037,12 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
     episodes_df, _ = read_table(episodes_path)
     execute = int(meta["config"]["data"]["execute_steps"])
     ids = parse_ids(episodes, "--episodes")
-    if task == "pusht":
-        return render_episodes("pusht", None, episodes_df, steps_df, execute, ids, out_dir, f"episode-{tag}", opts,
-                               progress, first_seed=int(meta["first_seed"]))
-    from tasks.avoiding import make_physics
+    from slfm_cli.core.config import from_dict
 
-    physics = make_physics(str(meta["backend"]), float(meta["l3_radius"]), data)
-    try:
-        return render_episodes("avoiding", physics, episodes_df, steps_df, execute, ids, out_dir,
-                               f"episode-{tag}", opts, progress)
-    finally:
-        physics.close()
+    cfg = from_dict(meta["config"])
+    with t.evaluation(cfg, t.stored_evaluation(meta, episodes_df), data) as evaluation:
+        return render_episodes(t, evaluation, episodes_df, steps_df, execute, ids, out_dir, f"episode-{tag}", opts,
+                               progress)
 
 
 def main() -> None:

@@ -23,6 +23,8 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from tasks.registry import get_task
+
 from .core.config import ConfigError
 
 _SLFM = [sys.executable, "-c", "from slfm_cli.cli import main; main()"]
@@ -68,9 +70,10 @@ class SweepJob:
         for item in self.overrides:
             train += ["--set", item]
         rollouts = []
-        if self.task in ("avoiding", "pusht"):
+        simulated = get_task(self.task).simulated
+        if simulated:
             rollouts = ["--episodes", str(self.episodes)] + ([] if self.trajectories else ["--no-trajectories"])
-        name = f"{self.task}_episodes-{self.tag}" if rollouts else f"crossing_samples-{self.tag}"
+        name = f"{self.task}_episodes-{self.tag}" if simulated else f"{self.task}_samples-{self.tag}"
 
         def deploy(folder: Path, *extra: str) -> list[str]:  # the argument order is part of the step's record
             return [*_SLFM, "deploy", "--task", self.task, "--checkpoint", str(self.run_dir), "--out", str(folder),
@@ -81,7 +84,7 @@ class SweepJob:
             return [(train, None)] + [(deploy(folder, "--steps", str(n)), folder / f"{name}-steps{n}.parquet")
                                       for n, folder in folders.items()]
         out = [(train, None), (deploy(self.results), self.results / f"{name}.parquet")]
-        if self.intervene_states and self.task in ("avoiding", "pusht"):
+        if self.intervene_states and simulated:
             rule = [] if self.intervene_depths is None else ["--decision", "depth", f"--depths={self.intervene_depths}"]
             if self.intervene_entropy_threshold is not None:
                 rule += ["--entropy-threshold", str(self.intervene_entropy_threshold)]

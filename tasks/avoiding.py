@@ -255,6 +255,9 @@ class AvoidingEnv:
     def snapshot(self) -> AvoidingState:
         return self._state.copy()
 
+    def close(self) -> None:
+        """Nothing of its own to free: the physics is its evaluation's (closed there)."""
+
     def restore(self, state: AvoidingState) -> None:
         self._state = state.copy()
 

@@ -367,3 +367,7 @@ class PushTEnv:
     def state(self) -> PushTState:
         """The current state (not a copy: read only)."""
         return self._state
+
+    def close(self) -> None:
+        """Drop the simulators (gym-pusht's own close shuts pygame down for every simulator of the process)."""
+        self._pool = {}

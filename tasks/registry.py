@@ -1,23 +1,128 @@
-"""Task registry: name -> task object (imported lazily, so `slfm --help` stays fast), and the loading of a
-checkpoint checked against the task it names."""
+"""The task registry: every `--task` name and the class behind it, read from the Python entry points of the
+group `slfm.tasks` (the contract a class keeps: `slfm_cli.core.task_contract`), and the loading of a
+checkpoint checked against the task it names.
+
+slfm's own tasks are entry points of its pyproject.toml like any plugin's; a source tree run without
+installing it has no such metadata, and then the same table is read from BUILTIN_TASKS (a test holds the two
+equal). Discovery reads names only, so listing tasks imports none; a task's module is imported when the
+task is used. A plugin that cannot be imported, is not a `Task`, misses what the contract needs or reuses a
+registered name is refused with one error line naming its package and entry point.
+"""
 
 from __future__ import annotations
 
+import functools
 import importlib
+import importlib.metadata
+import re
+from dataclasses import dataclass
 from pathlib import Path
 
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError
+from slfm_cli.core.task_contract import Task
 
-TASKS = {"crossing": ("tasks.crossing", "CrossingTask"), "avoiding": ("tasks.avoiding_task", "AvoidingTask"),
-         "pusht": ("tasks.pusht_task", "PushTTask")}
+GROUP = "slfm.tasks"
+PROJECT = "slfm"
+BUILTIN_TASKS = {
+    "crossing": "tasks.crossing:CrossingTask",
+    "avoiding": "tasks.avoiding_task:AvoidingTask",
+    "pusht": "tasks.pusht_task:PushTTask",
+}
+NAME = re.compile(r"[a-z][a-z0-9_]*")  # a task name is part of table kinds (`NAME_episodes`) and file names
 
 
-def get_task(name: str):
-    if name not in TASKS:
-        raise ConfigError(f"unknown task '{name}' (choose from {', '.join(TASKS)})")
-    module, cls = TASKS[name]
-    return getattr(importlib.import_module(module), cls)()
+class TaskError(ConfigError):
+    """A task that is not registered, or a registered one that breaks the contract."""
+
+
+@dataclass(frozen=True)
+class TaskEntry:
+    name: str
+    target: str  # "module:Class"
+    package: str
+
+    @property
+    def where(self) -> str:
+        return f"package '{self.package}', entry point '{self.name} = {self.target}'"
+
+
+def discover() -> list[TaskEntry]:
+    found = [TaskEntry(ep.name, ep.value, ep.dist.name if ep.dist is not None else "(unknown package)")
+             for ep in importlib.metadata.entry_points(group=GROUP)]
+    if not any(entry.package == PROJECT for entry in found):
+        found = [TaskEntry(name, target, PROJECT) for name, target in BUILTIN_TASKS.items()] + found
+    return list(dict.fromkeys(found))
+
+
+def _entries() -> dict[str, list[TaskEntry]]:
+    out: dict[str, list[TaskEntry]] = {}
+    for entry in discover():
+        out.setdefault(entry.name, []).append(entry)
+    return out
+
+
+def task_names() -> tuple[str, ...]:
+    """The registered names: slfm's own in the order of its table, then the plugins' by name."""
+    entries = _entries()
+    own = [n for n in BUILTIN_TASKS if n in entries]
+    return (*own, *sorted(n for n in entries if n not in own))
+
+
+def entry_of(name: str) -> TaskEntry:
+    entries = _entries().get(name, [])
+    if not entries:
+        raise TaskError(f"unknown task '{name}' (choose from {', '.join(task_names())}; a plugin adds one "
+                        f"through an '{GROUP}' entry point)")
+    if len(entries) > 1:
+        own = [e for e in entries if e.package == PROJECT]
+        others = "; ".join(e.where for e in entries if e.package != PROJECT)
+        clash = f"clashes with the built-in task '{name}'" if own else "is declared more than once"
+        raise TaskError(f"task '{name}' of {others} {clash}: rename that entry point or uninstall the package")
+    return entries[0]
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
+
+
+@functools.cache
+def _load(entry: TaskEntry) -> Task:
+    if not NAME.fullmatch(entry.name):
+        raise TaskError(f"task '{entry.name}' ({entry.where}): a task name is lower-case letters, digits and '_', "
+                        "starting with a letter (it names tables and files)")
+    module_name, _, attr = entry.target.partition(":")
+    try:
+        obj = importlib.import_module(module_name.strip())
+        for part in attr.strip().split(".") if attr.strip() else []:
+            obj = getattr(obj, part)
+        task = obj() if isinstance(obj, type) else None
+    except Exception as exc:  # a plugin's import or constructor may raise anything; it becomes one line
+        raise TaskError(f"task '{entry.name}' ({entry.where}) cannot be loaded: {_first_line(exc)}") from None
+    if not isinstance(task, Task):
+        raise TaskError(f"task '{entry.name}' ({entry.where}) is {obj!r}, not a subclass of "
+                        "slfm_cli.core.task_contract.Task")
+    problems = []
+    if task.name != entry.name:
+        problems.append(f"its name is '{task.name}'")
+    for attr_name in ("obs_dim", "act_dim"):
+        value = getattr(task, attr_name, None)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            problems.append(f"{attr_name} must be a positive integer, got {value!r}")
+    if type(task).dataset is Task.dataset:
+        problems.append("it does not implement dataset")
+    if task.simulated and type(task).evaluation is Task.evaluation:
+        problems.append("it is simulated but does not implement evaluation")
+    if problems:
+        raise TaskError(f"task '{entry.name}' ({entry.where}) breaks the task contract: {'; '.join(problems)} "
+                        "(see slfm_cli.core.task_contract)")
+    return task
+
+
+def get_task(name: str) -> Task:
+    """The task registered under name, imported and checked against the contract's interface."""
+    return _load(entry_of(name))
 
 
 def load_checkpoint(path: Path, expect_task: str | None = None) -> checkpoint.Checkpoint:

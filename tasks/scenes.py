@@ -281,3 +281,37 @@ class CrossingScene:
             line.set_data(x[: step + 1], y[: step + 1])
         self.fig.canvas.draw()
         return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()
+
+
+class PositionScene:
+    """The trail of a task's positions (the POSITION part of its observations) in fixed bounds, for a task
+    without a renderer of its own; the latest position is a black dot."""
+
+    def __init__(self, bounds, width: int = 320, height: int = 320):
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        (x0, x1), (y0, y1) = bounds
+        self.width, self.height = int(width), int(height)
+        dpi = 100
+        self.fig = Figure(figsize=(self.width / dpi, self.height / dpi), dpi=dpi)
+        FigureCanvasAgg(self.fig)
+        ax = self.fig.add_axes((0.0, 0.0, 1.0, 1.0))
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(y0, y1)
+        ax.axis("off")
+        self.trail = ax.scatter([], [], s=9)
+        (self.head,) = ax.plot([], [], "o", color="black", ms=6)
+        self.fig.canvas.draw()
+
+    def close(self) -> None:
+        self.fig.clear()
+
+    def frame(self, trail_xy: np.ndarray, trail_handles: np.ndarray | None = None) -> np.ndarray:
+        trail = np.asarray(trail_xy, dtype=np.float64).reshape(-1, 2)
+        handles = np.zeros(len(trail), dtype=np.int64) if trail_handles is None else np.asarray(trail_handles)
+        self.trail.set_offsets(trail)
+        self.trail.set_facecolor(HANDLE_COLOURS[handles % len(HANDLE_COLOURS)] / 255.0 if len(trail) else "none")
+        self.head.set_data(trail[-1:, 0], trail[-1:, 1])
+        self.fig.canvas.draw()
+        return np.asarray(self.fig.canvas.buffer_rgba())[..., :3].copy()

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import pytest
 
-from protocols.crossing_eval import crossing_metrics, sample_crossing
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import build
 from slfm_cli.core.train import train
+from tasks.crossing import crossing_metrics, sample_crossing
 from tasks.registry import get_task
 
 

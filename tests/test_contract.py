@@ -13,7 +13,7 @@ from slfm_cli.core.methods import BUILTIN_METHODS
 from slfm_cli.core.train import train
 from tasks.avoiding import AvoidingEnv, route_string
 from tasks.avoiding_pointmass import PointMassPhysics
-from tasks.registry import TASKS, get_task
+from tasks.registry import get_task, task_names
 
 TINY_DATA = {"crossing": {"data": {"n_samples": 64}},
              "avoiding": {"data": {"source": "scripted", "n_demos": 24}},
@@ -26,15 +26,15 @@ def tiny_cfg(name: str, seed: int = 0, method: str = "slfm") -> RunConfig:
 
 
 def test_registry_is_complete():
-    assert set(TASKS) == {"crossing", "avoiding", "pusht"}
-    for name in TASKS:
+    assert {"crossing", "avoiding", "pusht"} <= set(task_names())
+    for name in task_names():
         task = get_task(name)
         assert task.name == name
         assert task.obs_dim >= 1 and task.act_dim >= 1
 
 
 @pytest.mark.parametrize("method", BUILTIN_METHODS)
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", ["crossing", "avoiding", "pusht"])
 def test_defaults_build_a_valid_config(name, method):
     cfg = build(name, method, 3, get_task(name).defaults())
     assert isinstance(cfg, RunConfig)
@@ -46,7 +46,7 @@ def test_defaults_build_a_valid_config(name, method):
             assert got == (tuple(map(tuple, value)) if isinstance(value, list) else value), (section, key)
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", ["crossing", "avoiding", "pusht"])
 def test_dataset_shapes_and_finiteness(name):
     task = get_task(name)
     cfg = tiny_cfg(name)
@@ -60,7 +60,7 @@ def test_dataset_shapes_and_finiteness(name):
         assert ((ds.labels >= 0) & (ds.labels < cfg.model.n_handles)).all()
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", ["crossing", "avoiding", "pusht"])
 def test_dataset_is_a_function_of_the_seed(name):
     task = get_task(name)
     a, b, c = (task.dataset(tiny_cfg(name, seed), None) for seed in (4, 4, 5))

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from protocols.intervene import DEFAULT_ENTROPY_THRESHOLD, InterveneConfig, parse_pairs
+from protocols.intervene import InterveneConfig, parse_pairs
 from slfm_cli.report.protocol import (
     DECISION_STEP_TOLERANCE,
     OPEN_SHARE_TOLERANCE,
@@ -15,6 +15,7 @@ from slfm_cli.report.protocol import (
     intervention_section,
     prepare,
 )
+from tasks.avoiding_task import DEFAULT_ENTROPY_THRESHOLD, AvoidingTask
 
 LABELLED = {"backend": "d3il", "l3_radius": 0.025, "preset": "cpu", "window": 5}
 
@@ -39,11 +40,12 @@ def contrast_line(text: str, label: str = "SL-FM handle − FM noise") -> str:
 
 
 def test_the_depth_rule_defaults_to_no_entropy_test_and_the_band_rule_keeps_its_own():
-    base = {"pairs": parse_pairs("all", 4)}
-    assert InterveneConfig(**base, decision="depth", depths=(0.03,)).entropy_threshold == 0.0
-    assert InterveneConfig(**base).entropy_threshold == 0.5 == DEFAULT_ENTROPY_THRESHOLD["band"]
-    assert InterveneConfig(**base, decision="depth", depths=(0.03,), entropy_threshold=0.3).to_dict()[
-        "entropy_threshold"] == 0.3
+    task = AvoidingTask()
+    assert task.protocol({"decision": "depth", "depths": "0.03"}).entropy_threshold == 0.0
+    assert task.protocol({}).entropy_threshold == 0.5 == DEFAULT_ENTROPY_THRESHOLD["band"]
+    config = InterveneConfig(pairs=parse_pairs("all", 4), entropy_threshold=0.3,
+                             task_options=task.protocol({"decision": "depth", "depths": "0.03"}).options)
+    assert config.to_dict()["entropy_threshold"] == 0.3 and config.to_dict()["depths"] == (0.03,)
 
 
 def test_the_planted_biased_contrast_is_not_comparable():

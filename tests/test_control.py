@@ -10,8 +10,8 @@ import pytest
 from tiny import train_avoiding
 
 from protocols.control import (
-    ALL_ROUTES,
     ControlConfig,
+    TaskEvaluation,
     control,
     parse_range,
     parse_targets,
@@ -22,6 +22,7 @@ from protocols.rollout import CallLog, OpenLoopSchedule, Rollouts
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError
 from tasks.avoiding import AvoidingEnv
+from tasks.avoiding_task import AvoidingTask
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +33,15 @@ def runs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def cks(runs):
     return {m: checkpoint.load(p) for m, p in runs.items()}
+
+
+AVOIDING = AvoidingTask()
+
+
+@pytest.fixture(scope="module")
+def bench(physics):
+    """The point-mass Avoiding evaluation every route-control rollout of these tests runs on."""
+    return TaskEvaluation(AVOIDING, AVOIDING.on_physics(physics))
 
 
 def run(ck, physics, episodes, schedule=None):
@@ -74,18 +84,18 @@ def test_schedule_errors(cks, physics):
         run(cks["fm"], physics, [0], OpenLoopSchedule(np.zeros((5, 1), dtype=np.int64)))
 
 
-def test_exhaustive_control_chooses_on_fit_and_tests_on_held_out(cks, physics):
+def test_exhaustive_control_chooses_on_fit_and_tests_on_held_out(cks, physics, bench):
     cfg = ControlConfig(targets=("012", "123"), every=5, slots=2, fit_episodes=(0, 3), test_episodes=(100, 104))
-    table = control(cks["slfm"], cfg, physics)
+    table = control(cks["slfm"], cfg, bench)
     assert list(table.target) == ["012", "123"] and (table.schedule.str.len() == 2).all()
     assert (table.fit_episodes == 3).all() and (table.test_episodes == 4).all()
     # the chosen schedule is the one with the best fit success among all 16
-    outcomes = rollout_schedules(cks["slfm"], physics, 0, np.array([[a, b] for a in range(4) for b in range(4)]),
+    outcomes = rollout_schedules(cks["slfm"], bench, 0, np.array([[a, b] for a in range(4) for b in range(4)]),
                                  np.arange(3), 5)
     for row in table.itertuples():
         rate = ((outcomes.route == row.target) & outcomes.success).groupby(outcomes.schedule).mean()
         assert row.fit_success == rate.max()
-    again = control(cks["slfm"], cfg, physics)
+    again = control(cks["slfm"], cfg, bench)
     pd.testing.assert_frame_equal(table, again)
     # a target's figure path is a held-out rollout that reached it; unreached targets have none
     for row in table.itertuples():
@@ -94,9 +104,9 @@ def test_exhaustive_control_chooses_on_fit_and_tests_on_held_out(cks, physics):
             assert 100 <= row.path_episode < 104 and len(row.path) == 2 * (len(row.path_handle) + 1)
 
 
-def test_schedule_paths_follow_the_rollout_and_the_schedule(cks, physics):
+def test_schedule_paths_follow_the_rollout_and_the_schedule(cks, physics, bench):
     schedules, episodes, every = np.array([[2, 0], [1, 3]]), np.array([7, 3]), 5
-    shown = schedule_paths(cks["slfm"], physics, 0, schedules, episodes, every)
+    shown = schedule_paths(cks["slfm"], bench, 0, schedules, episodes, every)
     execute = cks["slfm"].cfg.data.execute_steps
     for i, got in enumerate(shown):
         per_call = np.repeat(schedules[i:i + 1], every, axis=1).T
@@ -112,33 +122,33 @@ def test_schedule_paths_follow_the_rollout_and_the_schedule(cks, physics):
         assert got["path_decisions"] == [s for s in starts if s < len(handle)]  # slots the episode lived to
 
 
-def test_cem_runs_and_is_repeatable(cks, physics):
+def test_cem_runs_and_is_repeatable(cks, physics, bench):
     cfg = ControlConfig(targets=("012",), every=5, slots=2, search="cem", fit_episodes=(0, 2),
                         test_episodes=(50, 52), population=4, elites=2, iterations=2)
-    table = control(cks["slfm"], cfg, physics)
-    pd.testing.assert_frame_equal(table, control(cks["slfm"], cfg, physics))
+    table = control(cks["slfm"], cfg, bench)
+    pd.testing.assert_frame_equal(table, control(cks["slfm"], cfg, bench))
     assert table.search.iloc[0] == "cem"
 
 
-def test_control_input_errors(cks, physics):
-    assert len(parse_targets("all")) == 24 == len(set(ALL_ROUTES))
+def test_control_input_errors(cks, physics, bench):
+    assert len(parse_targets("all", AVOIDING)) == 24 == len(set(AVOIDING.outcome_labels))
     for bad in ("013,9xx", "3aa", "", "0123"):
         with pytest.raises(ConfigError, match="--targets"):
-            parse_targets(bad)
+            parse_targets(bad, AVOIDING)
     with pytest.raises(ConfigError, match="range"):
         parse_range("5-2", "--fit-episodes")
     with pytest.raises(ConfigError, match="no handles"):
-        control(cks["fm"], ControlConfig(targets=("012",)), physics)
+        control(cks["fm"], ControlConfig(targets=("012",)), bench)
 
 
 def test_control_report_counts_targets_reached_on_held_out_streams():
     from slfm_cli.report.control import control_section
 
-    rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": list(ALL_ROUTES),
+    rows = pd.DataFrame({"method": "slfm", "seed": 0, "search": "exhaustive", "target": list(AVOIDING.outcome_labels),
                          "test_success": [1.0] * 22 + [0.25, 0.0], "fit_success": [1.0] * 23 + [0.4],
                          "free_success": np.linspace(0.2, 0.0, 24), "backend": "d3il", "l3_radius": 0.025,
                          "preset": "cpu", "slots": 4, "every": 5, "source_noise": "stream", "fit_episodes": 16})
-    text = control_section(rows, Path("unused"))
+    text = control_section(rows, Path("unused"), AVOIDING)
     line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
     # 22 of 24 reached; the two failures are the least frequent free routes, so breadth 10 and 15 are full
     assert "| 22/24 |" in line and "| 1.000 / 1.000 / 0.917 |" in line and "| 4 x 5 | stream | 16 |" in line
@@ -147,7 +157,8 @@ def test_control_report_counts_targets_reached_on_held_out_streams():
     # a form not measured (fit_success missing, as the report reads a PPO table without the selector's own
     # fit score) shows no in-sample count rather than 0
     unmeasured = rows.assign(search="ppo (warm start: exhaustive)", fit_success=np.nan)
-    line = next(x for x in control_section(unmeasured, Path("unused")).splitlines() if x.startswith("| SL-FM |"))
+    text = control_section(unmeasured, Path("unused"), AVOIDING)
+    line = next(x for x in text.splitlines() if x.startswith("| SL-FM |"))
     assert "| 22/24 | — |" in line
 
 
@@ -160,7 +171,7 @@ def test_control_report_draws_one_path_per_reached_route(tmp_path):
                          "free_success": 0.1, "backend": "d3il", "l3_radius": 0.025, "preset": "cpu",
                          "slots": 4, "every": 5, "path": [path, None], "path_handle": [[0] * 5 + [1] * 5, None],
                          "path_decisions": [[0, 5], None], "source_noise": "stream", "fit_episodes": 16})
-    text = control_section(rows, tmp_path)
+    text = control_section(rows, tmp_path, AVOIDING)
     assert (tmp_path / "control_routes.png").stat().st_size > 0
     assert "(1 of 2 targets)" in text
 
@@ -221,31 +232,31 @@ def test_control_figure_shows_one_whole_run_even_when_another_setting_comes_firs
                                     "target": "012", "schedule": "0", "path": [path]}),
                       pd.DataFrame({**common, "method": "slfm", "seed": 0, "backend": "d3il",
                                     "target": "101", "schedule": "1", "path": [path]})], ignore_index=True)
-    text = control_section(rows, tmp_path)
+    text = control_section(rows, tmp_path, AVOIDING)
     assert "for SL-FM seed 0 (preset `cpu`, exhaustive search, source noise stream, 16 fit streams)" in text
     assert "(1 of 1 targets)" in text
 
 
-def test_zero_source_noise_makes_a_fully_scheduled_rollout_the_same_on_every_stream(cks, physics):
+def test_zero_source_noise_makes_a_fully_scheduled_rollout_the_same_on_every_stream(cks, physics, bench):
     """The handle's mean at every scheduled call: nothing is drawn, so two streams give one rollout."""
     whole = np.array([[0, 1, 2, 3] * 13], dtype=np.int64)  # 52 slots x 5 calls: past any episode's end
     streams = np.array([0, 7])
-    zero = schedule_paths(cks["slfm"], physics, 0, np.repeat(whole, 2, axis=0), streams, 5, zero_noise=True)
+    zero = schedule_paths(cks["slfm"], bench, 0, np.repeat(whole, 2, axis=0), streams, 5, zero_noise=True)
     assert zero[0]["path"] == zero[1]["path"] and zero[0]["path_handle"] == zero[1]["path_handle"]
-    drawn = schedule_paths(cks["slfm"], physics, 0, np.repeat(whole, 2, axis=0), streams, 5)
+    drawn = schedule_paths(cks["slfm"], bench, 0, np.repeat(whole, 2, axis=0), streams, 5)
     assert drawn[0]["path"] != drawn[1]["path"]  # the same schedule on the streams' noise differs
-    outcomes = rollout_schedules(cks["slfm"], physics, 0, whole, streams, 5, zero_noise=True)
+    outcomes = rollout_schedules(cks["slfm"], bench, 0, whole, streams, 5, zero_noise=True)
     assert outcomes.route.nunique() == 1 and outcomes.success.nunique() == 1
 
 
-def test_with_zero_source_noise_the_in_sample_score_is_the_held_out_score(cks, physics):
+def test_with_zero_source_noise_the_in_sample_score_is_the_held_out_score(cks, physics, bench):
     cfg = ControlConfig(targets=("012", "101", "123"), slots=52, every=5, search="cem", population=4, elites=2,
                         iterations=1, fit_episodes=(0, 1), test_episodes=(1000, 1032), source_noise="zero")
-    table = control(cks["slfm"], cfg, physics)
+    table = control(cks["slfm"], cfg, bench)
     assert (table.fit_success == table.test_success).all() and (table.source_noise == "zero").all()
     assert set(table.test_success) <= {0.0, 1.0}  # one deterministic rollout per schedule
     with pytest.raises(ConfigError, match="--source-noise"):
-        control(cks["slfm"], ControlConfig(targets=("012",), source_noise="small"), physics)
+        control(cks["slfm"], ControlConfig(targets=("012",), source_noise="small"), bench)
 
 
 # --- what the selector sets: the handle, the source noise, or both (issue 38) ---------------------------
@@ -256,12 +267,12 @@ def _noise(search="exhaustive", **kw):
     return ControlConfig(**{**base, **kw})
 
 
-def test_codebook_atoms_come_from_the_named_stream_and_are_stored(cks, physics):
+def test_codebook_atoms_come_from_the_named_stream_and_are_stored(cks, physics, bench):
     from slfm_cli.core import rng
 
     cfg = _noise()
-    table = control(cks["fm"], cfg, physics)
-    pd.testing.assert_frame_equal(table, control(cks["fm"], cfg, physics))  # every draw on the keyed streams
+    table = control(cks["fm"], cfg, bench)
+    pd.testing.assert_frame_equal(table, control(cks["fm"], cfg, bench))  # every draw on the keyed streams
     d = cks["fm"].policy.initial_noise_dim
     atoms = rng.normal(cfg.seed, np.arange(3), 0, "control/noise-atoms", d)
     for row in table.itertuples():
@@ -269,38 +280,38 @@ def test_codebook_atoms_come_from_the_named_stream_and_are_stored(cks, physics):
         picked = [int(c) for c in row.schedule]
         assert np.array_equal(np.asarray(row.noise_schedule).reshape(2, d), atoms[picked])
         assert row.handle_schedule == [-1, -1] and row.interface == "noise" and row.atoms == 3
-    other_seed = control(cks["fm"], ControlConfig(**{**cfg.to_dict(), "seed": 5}), physics)
+    other_seed = control(cks["fm"], ControlConfig(**{**cfg.to_dict(), "seed": 5}), bench)
     assert not np.array_equal(np.asarray(other_seed.noise_atoms.iloc[0]), atoms.reshape(-1))
 
 
-def test_noise_codebook_exhaustive_evaluates_exactly_m_to_the_slots_schedules(cks, physics, monkeypatch):
+def test_noise_codebook_exhaustive_evaluates_exactly_m_to_the_slots_schedules(cks, physics, monkeypatch, bench):
     import protocols.control as control_mod
 
     seen = []
     real = control_mod.rollout_schedules
 
-    def counting(ck, physics_, seed, schedules, episodes, every, *args):
+    def counting(ck, bench_, seed, schedules, episodes, every, *args):
         seen.append((len(schedules), tuple(episodes)))
-        return real(ck, physics_, seed, schedules, episodes, every, *args)
+        return real(ck, bench_, seed, schedules, episodes, every, *args)
 
     monkeypatch.setattr(control_mod, "rollout_schedules", counting)
-    table = control(cks["fm"], _noise(), physics)
+    table = control(cks["fm"], _noise(), bench)
     assert seen[0] == (3 ** 2, (0, 1, 2))  # the search: every schedule on every fit stream, once
     assert all(row.budget_candidates[-1] == 9 for row in table.itertuples())
     # the chosen schedule is the best of the nine on the fit streams
     monkeypatch.setattr(control_mod, "rollout_schedules", real)
     steering = control_mod.steering_for(cks["fm"], _noise())
     options = np.array([[a, b] for a in range(3) for b in range(3)])
-    outcomes = real(cks["fm"], physics, 0, steering.option_plans(options), np.arange(3), 5)
+    outcomes = real(cks["fm"], bench, 0, steering.option_plans(options), np.arange(3), 5)
     for row in table.itertuples():
         rate = ((outcomes.route == row.target) & outcomes.success).groupby(outcomes.schedule).mean()
         assert row.fit_success == rate.max()
 
 
-def test_best_of_n_curve_ends_at_the_chosen_schedule(cks, physics):
+def test_best_of_n_curve_ends_at_the_chosen_schedule(cks, physics, bench):
     for ck, cfg in ((cks["fm"], _noise()), (cks["slfm"], _noise(interface="both", search="cem", population=4,
                                                                  elites=2, iterations=2))):
-        table = control(ck, cfg, physics)
+        table = control(ck, cfg, bench)
         for row in table.itertuples():
             n = row.budget_candidates
             assert n == sorted(n) and n[0] == 1 and len(set(n)) == len(n)
@@ -310,12 +321,12 @@ def test_best_of_n_curve_ends_at_the_chosen_schedule(cks, physics):
     assert table.schedule.str.fullmatch(r"\d:\d,\d:\d").all()  # (handle, atom) per slot
 
 
-def test_continuous_noise_is_searched_by_cem_within_the_bound(cks, physics):
+def test_continuous_noise_is_searched_by_cem_within_the_bound(cks, physics, bench):
     from protocols.control import NOISE_BOUND
 
     cfg = _noise(noise_space="continuous", atoms=0, search="cem", population=4, elites=2, iterations=2)
-    table = control(cks["fm"], cfg, physics)
-    pd.testing.assert_frame_equal(table, control(cks["fm"], cfg, physics))
+    table = control(cks["fm"], cfg, bench)
+    pd.testing.assert_frame_equal(table, control(cks["fm"], cfg, bench))
     noise = np.stack([np.asarray(v) for v in table.noise_schedule])
     assert noise.shape[1] == 2 * cks["fm"].policy.initial_noise_dim and (np.abs(noise) <= NOISE_BOUND).all()
     assert (table.schedule == "continuous noise").all() and table.noise_atoms.isna().all()
@@ -325,26 +336,26 @@ def test_continuous_noise_is_searched_by_cem_within_the_bound(cks, physics):
 
 @pytest.mark.parametrize("method,interface,source_noise", [("fm", "noise", "stream"), ("slfm", "noise", "zero"),
                                                            ("slfm", "both", "stream")])
-def test_deterministic_form_scores_in_sample_what_it_scores_held_out(cks, physics, method, interface, source_noise):
+def test_deterministic_form_scores_in_sample_what_it_scores_held_out(cks, bench, method, interface, source_noise):
     """Slots past every episode's end and nothing left to draw at a scheduled call: one rollout per schedule."""
     cfg = _noise(interface=interface, slots=52, search="cem", population=4, elites=2, iterations=1,
                  fit_episodes=(0, 1), test_episodes=(1000, 1032), source_noise=source_noise)
-    table = control(cks[method], cfg, physics)
+    table = control(cks[method], cfg, bench)
     assert (table.fit_success == table.test_success).all() and set(table.test_success) <= {0.0, 1.0}
 
 
-def test_with_the_stream_handle_draw_the_noise_interface_is_not_deterministic_on_slfm(cks, physics):
+def test_with_the_stream_handle_draw_the_noise_interface_is_not_deterministic_on_slfm(cks, physics, bench):
     whole = np.full((1, 52), -1)
     noise = np.zeros((1, 52, cks["slfm"].policy.initial_noise_dim))
     from protocols.control import Plans
 
     streams = np.arange(8)
-    drawn = rollout_schedules(cks["slfm"], physics, 0, Plans(whole, noise), streams, 5)
-    fixed = rollout_schedules(cks["slfm"], physics, 0, Plans(whole, noise), streams, 5, fixed_handle_draw=True)
+    drawn = rollout_schedules(cks["slfm"], bench, 0, Plans(whole, noise), streams, 5)
+    fixed = rollout_schedules(cks["slfm"], bench, 0, Plans(whole, noise), streams, 5, fixed_handle_draw=True)
     assert fixed.route.nunique() == 1 and drawn.route.nunique() > 1
 
 
-def test_a_method_without_handles_refuses_handle_and_both(cks, physics, runs, tmp_path):
+def test_a_method_without_handles_refuses_handle_and_both(cks, bench, runs, tmp_path):
     from typer.testing import CliRunner
 
     from slfm_cli.cli import app
@@ -352,7 +363,7 @@ def test_a_method_without_handles_refuses_handle_and_both(cks, physics, runs, tm
     for interface in ("handle", "both"):
         with pytest.raises(ConfigError, match="no handles"):
             control(cks["fm"], _noise(interface=interface) if interface == "both"
-                    else ControlConfig(targets=("012",)), physics)
+                    else ControlConfig(targets=("012",)), bench)
         result = CliRunner().invoke(app, ["control", "--checkpoint", str(runs["fm"]), "--out", str(tmp_path),
                                           "--interface", interface, "--targets", "012", "--slots", "1"])
         assert result.exit_code == 1 and result.output.count("error:") == 1 and "no handles" in result.output
@@ -409,11 +420,11 @@ def test_planted_tables_give_the_expected_gap_and_best_of_n_curve():
     assert controllability_gap(table.drop(columns=["test_hits"]), "old") is None
 
 
-def test_a_schedule_drawn_twice_is_rolled_out_once_with_the_same_outcomes(cks, physics):
+def test_a_schedule_drawn_twice_is_rolled_out_once_with_the_same_outcomes(cks, physics, bench):
     schedules = np.array([[1, 2], [0, 3], [1, 2], [1, 2]])
-    together = rollout_schedules(cks["slfm"], physics, 0, schedules, np.array([4, 9]), 5)
+    together = rollout_schedules(cks["slfm"], bench, 0, schedules, np.array([4, 9]), 5)
     for i, s in enumerate(schedules):
-        alone = rollout_schedules(cks["slfm"], physics, 0, s[None], np.array([4, 9]), 5)
+        alone = rollout_schedules(cks["slfm"], bench, 0, s[None], np.array([4, 9]), 5)
         mine = together[together.schedule == i].reset_index(drop=True)
         assert mine.route.tolist() == alone.route.tolist() and mine.success.tolist() == alone.success.tolist()
     assert together.schedule.tolist() == [0, 0, 1, 1, 2, 2, 3, 3] and together.episode.tolist() == [4, 9] * 4

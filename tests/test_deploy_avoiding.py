@@ -1,4 +1,4 @@
-"""Free deployment in Avoiding: deploy_avoiding's tables and `slfm deploy/report --task avoiding`."""
+"""Free deployment in Avoiding: protocols.deploy's tables and `slfm deploy/report --task avoiding`."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from cli_errors import single_error
 from tiny import AVOIDING as TINY
 from typer.testing import CliRunner
 
-from protocols.deploy import deploy_avoiding
+from protocols.deploy import deploy
 from slfm_cli.cli import app
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import build
@@ -22,12 +22,19 @@ from slfm_cli.core.provenance import PACKAGES
 from slfm_cli.core.train import train
 from tasks.avoiding import SUCCESS_Y, label_route
 from tasks.avoiding_pointmass import PointMassPhysics
+from tasks.avoiding_task import AvoidingTask
 from tasks.registry import get_task
 
 N_EPISODES = 8
 EPISODE_COLUMNS = {"method", "seed", "episode", "success", "collision", "steps", "route", "handles", "n_calls"}
-TIMING_KEYS = {"total_s", "policy_s", "env_s", "other_s", "control_steps", "policy_calls"}
+TIMING_KEYS = {"total_s", "policy_s", "env_s", "other_s", "env_steps", "policy_calls", "batched"}
 runner = CliRunner()
+TASK = AvoidingTask()
+
+
+def deploy_avoiding(ck, seed, n, physics, **kw):
+    """Free deployment on an Avoiding physics, as `slfm deploy` runs it."""
+    return deploy(ck, TASK, TASK.on_physics(physics), seed, n, **kw)
 
 
 def train_tiny(task_name, method, out, overrides):
@@ -76,7 +83,7 @@ def test_one_row_per_episode(runs, method):
         assert 1 <= row.steps <= 250
         assert not (row.success and row.collision)
     assert TIMING_KEYS <= set(timing)
-    assert timing["control_steps"] == episodes.steps.sum()
+    assert timing["env_steps"] == episodes.steps.sum()
     assert timing["policy_calls"] == episodes.n_calls.sum()
     assert min(timing["total_s"], timing["policy_s"], timing["env_s"]) >= 0
 

@@ -164,14 +164,14 @@ def test_report_on_a_non_utf8_folder_name_is_one_error_line(tmp_path):
 
 
 def test_deploy_to_a_non_utf8_out_is_refused_before_the_work(crossing_ck, tmp_path, monkeypatch):
-    monkeypatch.setattr("protocols.crossing_eval.sample_crossing", lambda *a: pytest.fail("the work ran"))
+    monkeypatch.setattr("tasks.crossing.sample_crossing", lambda *a: pytest.fail("the work ran"))
     single_error(invoke("deploy", "--checkpoint", crossing_ck, "--out", tmp_path / NOT_UTF8), "--out",
                  "not valid UTF-8")
     assert os.listdir(tmp_path) == []
 
 
 def test_deploy_refuses_a_folder_where_its_table_goes_before_the_work(crossing_ck, tmp_path, monkeypatch):
-    monkeypatch.setattr("protocols.crossing_eval.sample_crossing", lambda *a: pytest.fail("the work ran"))
+    monkeypatch.setattr("tasks.crossing.sample_crossing", lambda *a: pytest.fail("the work ran"))
     (tmp_path / "crossing_samples-slfm-s0.parquet").mkdir()
     single_error(invoke("deploy", "--checkpoint", crossing_ck, "--out", tmp_path), "--out",
                  "crossing_samples-slfm-s0.parquet", "folder")
@@ -261,7 +261,7 @@ def test_train_on_a_full_disk_keeps_the_last_checkpoint(tmp_path, monkeypatch):
     (["--intervene-entropy-threshold", 5], ["--intervene-entropy-threshold"]),
     (["--intervene-entropy-threshold", "nan"], ["--intervene-entropy-threshold"]),
     (["--intervene-states", 10**6], ["--intervene-states"]),
-    (["--task", "pusht", "--intervene-entropy-threshold", 0.3], ["--intervene-entropy-threshold", "pusht"]),
+    (["--task", "pusht", "--intervene-entropy-threshold", 1.3], ["--intervene-entropy-threshold"]),
     (["--task", "pusht", "--intervene-depths", "-0.1"], ["--intervene-depths", "pusht"]),
     (["--task", "pusht", "--intervene-window", 301], ["--intervene-window", "300"]),
     (["--set", "train.lr=1e300"], ["train.lr"]),

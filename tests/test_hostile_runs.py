@@ -27,6 +27,7 @@ from slfm_cli.core.config import build
 from slfm_cli.core.data import Normalizer
 from slfm_cli.core.methods import build_policy
 from slfm_cli.core.tables import read_table
+from slfm_cli.core.task_contract import Evaluation
 from slfm_cli.core.train import LOG_FILE, TrainingError, train
 from tasks.avoiding_task import AvoidingTask
 from tasks.crossing import CrossingTask
@@ -177,13 +178,13 @@ def test_a_fresh_run_never_overwrites_a_checkpoint_that_appeared_meanwhile(run_a
 # --- intervene: parts carry their row count and digest, checked on resume ------------------------
 
 class Fakes:
-    def find(self, ck, cfg, physics, timing=None):
+    def find(self, ck, cfg, protocol, evaluation, timing=None):
         n = 6
         return pd.DataFrame({"state_id": np.arange(n), "decision_rule": "band", "decision_depth": math.nan,
                              "episode": np.arange(n), "decision_call": np.zeros(n, dtype=np.int64),
                              "decision_step": np.zeros(n, dtype=np.int64), "decision_entropy": np.ones(n)})
 
-    def chunk(self, ck, cfg, states, physics, timing=None):
+    def chunk(self, ck, task, cfg, states, evaluation, timing=None):
         rows = np.repeat(states.state_id.to_numpy(), 3)
         return pd.DataFrame({"state_id": rows, "future_sep_m": rows * 0.5})
 
@@ -200,8 +201,10 @@ def test_a_cut_part_is_recomputed_on_resume(tmp_path, monkeypatch, cut):
     monkeypatch.setattr(iv_mod, "run_chunk", fakes.chunk)
     ck = SimpleNamespace(cfg=build("avoiding", "slfm", 0, AvoidingTask().defaults(), overrides=AV_TINY), epoch=1)
     cfg = InterveneConfig(pairs=parse_pairs("all", 4), window=2, n_states=6, candidates=8, chunk=2, seed=0)
-    physics = SimpleNamespace(name="pointmass", l3_radius=0.025)
-    full, _ = intervene(ck, cfg, tmp_path / "full", "t", physics, progress=False)
+    task = AvoidingTask()
+    where = (task, cfg, task.protocol({}), Evaluation(make=lambda: None,
+                                                      protocol_columns={"backend": "pointmass", "l3_radius": 0.025}))
+    full, _ = intervene(ck, *where, tmp_path / "full", "t", progress=False)
     real, n_parts = fakes.chunk, []
 
     def killed_after_two_parts(*args, **kw):
@@ -212,10 +215,10 @@ def test_a_cut_part_is_recomputed_on_resume(tmp_path, monkeypatch, cut):
 
     monkeypatch.setattr(iv_mod, "run_chunk", killed_after_two_parts)
     with pytest.raises(KeyboardInterrupt):
-        intervene(ck, cfg, tmp_path / "cut", "t", physics, progress=False)
+        intervene(ck, *where, tmp_path / "cut", "t", progress=False)
     halve_rows(tmp_path / "cut" / ".intervene-t" / cut)
     monkeypatch.setattr(iv_mod, "run_chunk", real)
-    target, timing = intervene(ck, cfg, tmp_path / "cut", "t", physics, progress=False)
+    target, timing = intervene(ck, *where, tmp_path / "cut", "t", progress=False)
     assert pd.read_parquet(target).equals(pd.read_parquet(full))  # 18 rows, as the uninterrupted run
     assert timing["recomputed_parts"] == [cut]
 

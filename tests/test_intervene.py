@@ -8,18 +8,19 @@ import numpy as np
 import pandas as pd
 import pytest
 from cli_errors import single_error
-from tiny import train_avoiding
+from tiny import avoiding_intervene, train_avoiding
 from typer.testing import CliRunner
 
 import protocols.intervene as iv_mod
 import protocols.rollout as rollout_mod
-from protocols.intervene import InterveneConfig, intervene, parse_pairs, replay_prefix
+from protocols.intervene import parse_pairs, replay_prefix
 from protocols.rollout import Intervention, Rollouts, RolloutState, StepLog
 from slfm_cli.cli import app
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError
 from tasks.avoiding import AvoidingEnv
 from tasks.avoiding_pointmass import PointMassPhysics
+from tasks.avoiding_task import parse_depths
 
 COLUMNS = ["method", "seed", "state_id", "decision_step", "intervention", "handle_a", "handle_b", "route_a",
            "route_b", "success_a", "success_b", "future_sep_m"]
@@ -220,17 +221,17 @@ def test_same_intervention_twice_gives_identical_branches(cks, physics, method):
 
 # --- the protocol end to end --------------------------------------------------------------------
 
-def cfg_for(**kw) -> InterveneConfig:
+def cfg_for(**kw) -> dict:
     base = {"pairs": parse_pairs("all", 4), "window": 2, "n_states": 6, "candidates": 8, "chunk": 2, "seed": 0}
-    return InterveneConfig(**{**base, **kw})
+    return {**base, **kw}
 
 
 @pytest.fixture(scope="module")
 def tables(cks, tmp_path_factory):
     out = {}
     for method, ck in cks.items():
-        path, timing = intervene(ck, cfg_for(), tmp_path_factory.mktemp(f"iv-{method}"), "t", PointMassPhysics(),
-                                 progress=False)
+        path, timing = avoiding_intervene(ck, PointMassPhysics(), tmp_path_factory.mktemp(f"iv-{method}"), "t",
+                                          **cfg_for())
         assert not (path.parent / ".intervene-t").exists()  # parts removed once the table is written
         out[method] = pd.read_parquet(path)
     return out
@@ -284,25 +285,25 @@ def test_resume_after_interruption(cks, tables, tmp_path, monkeypatch):
 
     monkeypatch.setattr(iv_mod, "run_chunk", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        intervene(ck, cfg_for(), tmp_path, "t", PointMassPhysics(), progress=False)
+        avoiding_intervene(ck, PointMassPhysics(), tmp_path, "t", **cfg_for())
     parts = tmp_path / ".intervene-t"
     assert sorted(p.name for p in parts.glob("part-*.parquet")) == ["part-0000.parquet"]
     assert (parts / "states.parquet").exists()
 
     # other arguments into the same parts folder are refused, and leave the parts alone
     with pytest.raises(ConfigError) as err:
-        intervene(ck, cfg_for(window=3), tmp_path, "t", PointMassPhysics(), progress=False)
+        avoiding_intervene(ck, PointMassPhysics(), tmp_path, "t", **cfg_for(window=3))
     assert "other arguments" in str(err.value) and "\n" not in str(err.value)
     assert sorted(p.name for p in parts.glob("part-*.parquet")) == ["part-0000.parquet"]
 
     chunks = []
 
-    def counting(ck_, cfg_, states, *args, **kw):
+    def counting(ck_, task_, cfg_, states, *args, **kw):
         chunks.append(states.state_id.tolist())
-        return real(ck_, cfg_, states, *args, **kw)
+        return real(ck_, task_, cfg_, states, *args, **kw)
 
     monkeypatch.setattr(iv_mod, "run_chunk", counting)
-    path, _ = intervene(ck, cfg_for(), tmp_path, "t", PointMassPhysics(), progress=False)
+    path, _ = avoiding_intervene(ck, PointMassPhysics(), tmp_path, "t", **cfg_for())
     assert chunks == [[2, 3], [4, 5]]  # only the missing parts are computed
     resumed = pd.read_parquet(path)
     pd.testing.assert_frame_equal(resumed, tables["slfm"])
@@ -318,14 +319,15 @@ def test_resume_after_interruption(cks, tables, tmp_path, monkeypatch):
     ("", "deep", "--decision must be one of")])
 def test_parse_depths_rejects(text, decision, needle):
     with pytest.raises(ConfigError, match=needle):
-        iv_mod.parse_depths(text, decision)
+        parse_depths(text, decision)
 
 
 def test_depth_rule_finds_prefixes_past_each_depth(cks, physics, tmp_path):
     """Every depth past the start gives decision calls after a real prefix, from the same free episodes."""
     depths = (-0.25, -0.2)
-    cfg = cfg_for(decision="depth", depths=depths, n_states=4, candidates=6)  # the depth rule: no entropy test
-    path, _ = intervene(cks["slfm"], cfg, tmp_path, "d", physics, progress=False)
+    # the depth rule: no entropy test
+    path, _ = avoiding_intervene(cks["slfm"], physics, tmp_path, "d", decision="depth", depths=depths,
+                                 **cfg_for(n_states=4, candidates=6))
     table = pd.read_parquet(path)
     assert set(table.decision_rule) == {"depth>=-0.25", "depth>=-0.2"}
     # every row records its rule's definition: the depth rule's default threshold 0, no minimum prefix
@@ -355,8 +357,8 @@ def test_depth_rule_finds_prefixes_past_each_depth(cks, physics, tmp_path):
 
 
 def test_min_prefix_calls_delays_the_band_decision(cks, physics, tmp_path):
-    cfg = cfg_for(min_prefix_calls=3, entropy_threshold=0.0, n_states=3, candidates=4)
-    path, _ = intervene(cks["fm"], cfg, tmp_path, "m", physics, progress=False)
+    path, _ = avoiding_intervene(cks["fm"], physics, tmp_path, "m",
+                                 **cfg_for(min_prefix_calls=3, entropy_threshold=0.0, n_states=3, candidates=4))
     table = pd.read_parquet(path)
     assert (table.decision_call >= 3).all()
 

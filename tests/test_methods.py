@@ -9,10 +9,10 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from tiny import avoiding_intervene
 
-from protocols.crossing_eval import crossing_metrics, sample_crossing
-from protocols.deploy import deploy_avoiding
-from protocols.intervene import InterveneConfig, intervene, parse_pairs
+from protocols.deploy import deploy
+from protocols.intervene import parse_pairs
 from slfm_cli.core import checkpoint, clustering
 from slfm_cli.core.config import build
 from slfm_cli.core.method_contract import TrainDraws
@@ -20,6 +20,8 @@ from slfm_cli.core.methods import BUILTIN_METHODS, build_policy, method_class
 from slfm_cli.core.policy import FlowPolicy
 from slfm_cli.core.train import train
 from tasks.avoiding_pointmass import PointMassPhysics
+from tasks.avoiding_task import AvoidingTask
+from tasks.crossing import crossing_metrics, sample_crossing
 from tasks.registry import get_task
 
 # the flow-matching family (Diffusion Policy, `dp`, shares the contract but not the field or the lift)
@@ -46,13 +48,13 @@ def test_every_method_trains_deploys_and_intervenes(tmp_path, method):
     assert (samples.kind == "forced").any() == ck.policy.has_handles
 
     ck = tiny_run(tmp_path, "avoiding", method, {"data": {"source": "scripted", "n_demos": 24}})
-    episodes, steps, timing = deploy_avoiding(ck, 0, 6, PointMassPhysics(), progress=False)
+    task = AvoidingTask()
+    episodes, steps, timing = deploy(ck, task, task.on_physics(PointMassPhysics()), 0, 6, progress=False)
     assert len(episodes) == 6 and episodes.route.str.len().eq(3).all()
     for handles in episodes.handles:
         assert ((handles >= 0) & (handles < ck.policy.n_handles)).all()
-    cfg = InterveneConfig(pairs=parse_pairs("0-1", ck.cfg.model.n_handles), window=2, n_states=2,
-                          entropy_threshold=0.0, candidates=4, chunk=1)
-    target, _ = intervene(ck, cfg, tmp_path / "iv", method, PointMassPhysics(), progress=False)
+    target, _ = avoiding_intervene(ck, PointMassPhysics(), tmp_path / "iv", method, pairs=parse_pairs(
+        "0-1", ck.cfg.model.n_handles), window=2, n_states=2, entropy_threshold=0.0, candidates=4, chunk=1)
     table = pd.read_parquet(target)
     controls = table[table.intervention.isin(["same_handle", "same_noise"])]
     assert (controls.future_sep_m == 0.0).all() and (controls.route_a == controls.route_b).all()

@@ -216,12 +216,15 @@ def tiny_runs(tmp_path_factory):
 
 
 def test_deploy_batched_equals_one_episode_at_a_time(tiny_runs):
-    from protocols.deploy_pusht import deploy_pusht
+    from protocols.deploy import deploy
     from slfm_cli.core import checkpoint as ck_mod
+    from tasks.pusht_task import PushTTask
 
     ck = ck_mod.load(tiny_runs / "slfm")
-    a, steps_a, _ = deploy_pusht(ck, 0, 3, max_steps=40)
-    b, steps_b, _ = deploy_pusht(ck, 0, 3, max_steps=40, batch=False)
+    task = PushTTask()
+    evaluation = task.evaluation(ck.cfg, {"max_steps": 40}, None)
+    a, steps_a, _ = deploy(ck, task, evaluation, 0, 3, progress=False)
+    b, steps_b, _ = deploy(ck, task, evaluation, 0, 3, progress=False, batch=False)
     columns = ["reset_seed", "max_coverage", "final_coverage", "success", "steps", "first_contact_side",
                "first_contact_step", "n_calls"]
     assert a[columns].equals(b[columns]) and steps_a.equals(steps_b)
@@ -275,13 +278,14 @@ def test_deploy_intervene_report_commands(tiny_runs, tmp_path):
 
 
 def test_decision_comes_after_a_prefix_when_the_agent_starts_far(tiny_runs):
-    from protocols.intervene import parse_pairs
-    from protocols.intervene_pusht import PushTInterveneConfig, find_matched_states
+    from protocols.intervene import InterveneConfig, find_matched_states, parse_pairs
     from slfm_cli.core import checkpoint as ck_mod
+    from tasks.pusht_task import PushTTask
 
     ck = ck_mod.load(tiny_runs / "slfm")
-    cfg = PushTInterveneConfig(pairs=parse_pairs("all", 4), n_states=6, near=40.0, candidates=12)
-    states = find_matched_states(ck, cfg)
+    task = PushTTask()
+    cfg = InterveneConfig(pairs=parse_pairs("all", 4), n_states=6, candidates=12)
+    states = find_matched_states(ck, cfg, task.protocol({"near": 40.0}), task.evaluation(ck.cfg, {}, None))
     # the agent starts > 40 px away in most test seeds: those decisions need a prefix
     assert len(states) and (states.decision_step > 0).any()
     assert (states.decision_step == states.decision_call * 8).all()
@@ -290,7 +294,7 @@ def test_decision_comes_after_a_prefix_when_the_agent_starts_far(tiny_runs):
 def test_intervene_refuses_avoiding_options_and_bad_near(tiny_runs, tmp_path):
     result = runner.invoke(app, ["intervene", "--checkpoint", str(tiny_runs / "slfm"), "--out", str(tmp_path),
                                  "--decision", "depth"])
-    assert result.exit_code == 1 and "--decision: Avoiding options" in result.output
+    assert result.exit_code == 1 and "--decision: not options of task 'pusht'" in result.output
     result = runner.invoke(app, ["intervene", "--checkpoint", str(tiny_runs / "slfm"), "--out", str(tmp_path),
                                  "--near", "10"])
     assert result.exit_code == 1 and "--near must lie in (15, 512]" in result.output
@@ -328,9 +332,10 @@ def test_deploy_video_draws_each_stored_pose(tiny_runs, tmp_path):
 
 
 def test_intervene_video_panels_share_the_prefix(tiny_runs, tmp_path):
-    from protocols.render import pusht_branch_clip, render_clip, scene_drawer
+    from protocols.render import branch_clip, render_clip
     from slfm_cli.core.checkpoint import load
     from slfm_cli.core.tables import read_table
+    from tasks.pusht_task import PushTTask
 
     out = tmp_path / "results"
     result = runner.invoke(app, ["intervene", "--checkpoint", str(tiny_runs / "slfm"), "--out", str(out),
@@ -339,8 +344,12 @@ def test_intervene_video_panels_share_the_prefix(tiny_runs, tmp_path):
     table = next(out.glob("pusht_interventions-*.parquet"))
     assert next((out / "videos").glob("branches-*.mp4")).stat().st_size > 0
     df, meta = read_table(table)
-    clip = pusht_branch_clip(load(tiny_runs / "slfm"), df[df.state_id == df.state_id.iloc[0]], meta["intervene"])
-    draw, close = scene_drawer("pusht", None, 64, 64, "top")
+    task = PushTTask()
+    ck = load(tiny_runs / "slfm")
+    evaluation = task.evaluation(ck.cfg, task.stored_evaluation(meta, df), None)
+    sim = evaluation.make()
+    clip = branch_clip(ck, task, evaluation, df[df.state_id == df.state_id.iloc[0]], meta["intervene"], sim)
+    draw, close = task.scene(sim, 64, 64, "top")
     frames = render_clip(clip, draw)
     close()
     from protocols import video

@@ -256,7 +256,7 @@ def _setpoints(tmp_path) -> Path:
 COMMANDS = {
     "train": (lambda cks, tmp, out: ["train", "--out", out, *TINY_CROSSING], "--out", "slfm_cli.core.train.train"),
     "deploy crossing": (lambda cks, tmp, out: ["deploy", "--checkpoint", cks["crossing"], "--out", out],
-                        "--out", "protocols.crossing_eval.sample_crossing"),
+                        "--out", "tasks.crossing.sample_crossing"),
     "deploy avoiding": (lambda cks, tmp, out: ["deploy", "--checkpoint", cks["avoiding"], "--out", out,
                                                "--episodes", 2, "--no-progress"],
                         "--out", "protocols.deploy.deploy_avoiding"),
@@ -319,7 +319,7 @@ def test_output_folder_is_checked_before_the_work(cks, tmp_path, monkeypatch, co
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_read_only_output_folder_is_one_error_line(crossing_ck, tmp_path, monkeypatch):
-    _forbid(monkeypatch, "protocols.crossing_eval.sample_crossing")
+    _forbid(monkeypatch, "tasks.crossing.sample_crossing")
     out = tmp_path / "ro"
     out.mkdir()
     out.chmod(0o500)

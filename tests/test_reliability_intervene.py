@@ -27,12 +27,14 @@ from slfm_cli.core.config import ConfigError, build
 from slfm_cli.core.data import Normalizer
 from slfm_cli.core.methods import build_policy
 from slfm_cli.core.tables import write_table
+from slfm_cli.core.task_contract import Evaluation
 from tasks.avoiding_task import AvoidingTask
 
 TASK = AvoidingTask()
 TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
         "data": {"source": "scripted", "n_demos": 4}, "env": {"backend": "pointmass"}}
-PHYSICS = SimpleNamespace(name="pointmass", l3_radius=0.025)
+# the table's identity columns of a point-mass run; the fakes below never build its simulator
+EVALUATION = Evaluation(make=lambda: None, protocol_columns={"backend": "pointmass", "l3_radius": 0.025})
 runner = CliRunner()
 
 
@@ -51,14 +53,14 @@ class Fakes:
     def __init__(self, n_states=6, interrupt_at=None):
         self.n_states, self.interrupt_at, self.chunks, self.searches = n_states, interrupt_at, [], 0
 
-    def find(self, ck, cfg, physics, timing=None):
+    def find(self, ck, cfg, protocol, evaluation, timing=None):
         self.searches += 1
         n = self.n_states
         return pd.DataFrame({"state_id": np.arange(n), "decision_rule": "band", "decision_depth": math.nan,
                              "episode": np.arange(n), "decision_call": np.zeros(n, dtype=np.int64),
                              "decision_step": np.zeros(n, dtype=np.int64), "decision_entropy": np.ones(n)})
 
-    def chunk(self, ck, cfg, states, physics, timing=None):
+    def chunk(self, ck, task, cfg, states, evaluation, timing=None):
         self.chunks.append(states.state_id.tolist())
         if self.interrupt_at is not None and len(self.chunks) == self.interrupt_at:
             raise KeyboardInterrupt
@@ -77,7 +79,7 @@ def fakes(monkeypatch):
 
 
 def run(out, cfg=None, tag="t"):
-    return intervene(tiny_ck(), cfg or cfg_for(), out, tag, PHYSICS, progress=False)
+    return intervene(tiny_ck(), TASK, cfg or cfg_for(), TASK.protocol({}), EVALUATION, out, tag, progress=False)
 
 
 def interrupted(fakes, out, cfg=None):

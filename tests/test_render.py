@@ -16,14 +16,16 @@ from tiny import train_avoiding
 from typer.testing import CliRunner
 
 from protocols import video
-from protocols.render import ReproductionError, VideoOptions, avoiding_episode_track, parse_ids
+from protocols.render import ReproductionError, VideoOptions, episode_track, parse_ids
 from slfm_cli.cli import app
 from slfm_cli.core.config import ConfigError
 from slfm_cli.core.tables import read_table, write_table
 from tasks.avoiding_scene import obstacle_table
+from tasks.avoiding_task import AvoidingTask
 from tasks.data_root import d3il_models_dir
 
 runner = CliRunner()
+TASK = AvoidingTask()
 REPO = Path(__file__).resolve().parents[1]
 MODELS = d3il_models_dir()
 needs_models = pytest.mark.skipif(not MODELS.is_dir(), reason=f"D3IL model files not found at {MODELS}")
@@ -77,7 +79,7 @@ def _branch_video(runs, method, tmp_path, *extra):
 # --- branch videos ---------------------------------------------------------------------------------
 
 def test_branch_panels_agree_until_the_window_opens_then_differ(runs, tmp_path):
-    from protocols.render import avoiding_branch_clip, render_clip, scene_drawer
+    from protocols.render import branch_clip, render_clip
     from tasks.avoiding_pointmass import PointMassPhysics
     from tasks.registry import load_checkpoint
 
@@ -86,10 +88,11 @@ def test_branch_panels_agree_until_the_window_opens_then_differ(runs, tmp_path):
     df, meta = read_table(table)
     rows = df[df.state_id == 0]
     decision_step = int(rows.decision_step.iloc[0])
-    physics = PointMassPhysics()
-    clip = avoiding_branch_clip(load_checkpoint(ck_path), rows, meta["intervene"], physics)
+    evaluation = TASK.on_physics(PointMassPhysics())
+    sim = evaluation.make()
+    clip = branch_clip(load_checkpoint(ck_path), TASK, evaluation, rows, meta["intervene"], sim)
     assert clip.shared_prefix == decision_step + 1
-    draw, close = scene_drawer("avoiding", physics, 160, 120, "top")
+    draw, close = TASK.scene(sim, 160, 120, "top")
     frames = render_clip(clip, draw)
     close()
     K = 4
@@ -167,19 +170,19 @@ def test_a_table_the_checkpoint_does_not_reproduce_is_refused(runs, tmp_path):
 # --- free episodes ---------------------------------------------------------------------------------
 
 def test_an_episode_renders_to_identical_frames_twice(runs, tmp_path):
-    from protocols.render import Clip, render_clip, scene_drawer
+    from protocols.render import Clip, render_clip
     from tasks.avoiding_pointmass import PointMassPhysics
 
     _, tables = runs["slfm"]
     steps, meta = read_table(next(tables.glob("avoiding_steps-*.parquet")))
     episodes, _ = read_table(next(tables.glob("avoiding_episodes-*.parquet")))
-    physics = PointMassPhysics()
+    sim = TASK.on_physics(PointMassPhysics()).make()
     row = next(episodes.itertuples())
     execute = meta["config"]["data"]["execute_steps"]
     frames = []
     for _ in range(2):
-        track = avoiding_episode_track(physics, steps[steps.episode == row.episode], row, execute)
-        draw, close = scene_drawer("avoiding", physics, 160, 120, "top")
+        track = episode_track(TASK, sim, steps[steps.episode == row.episode], row, execute)
+        draw, close = TASK.scene(sim, 160, 120, "top")
         frames.append(render_clip(Clip([track], "h"), draw))
         close()
     assert len(frames[0]) == int(row.steps) + 1
@@ -353,36 +356,37 @@ def test_episode_track_refuses_missing_rows():
     row = pd.DataFrame({"episode": [4], "steps": [3], "success": [False], "collision": [False], "route": ["---"],
                         "handles": [[0]]}).itertuples().__next__()
     with pytest.raises(ReproductionError, match="no rows of episode 4"):
-        avoiding_episode_track(PointMassPhysics(), pd.DataFrame(columns=["step", "des_x", "des_y", "x", "y"]),
-                               row, 4)
+        episode_track(TASK, TASK.on_physics(PointMassPhysics()).make(),
+                      pd.DataFrame(columns=["step", "des_x", "des_y", "x", "y"]), row, 4)
 
 
 # --- route control -----------------------------------------------------------------------------------
 
 def test_control_clip_replays_the_stored_held_out_rollout(runs):
-    from protocols.control import schedule_paths
+    from protocols.control import TaskEvaluation, schedule_paths
     from protocols.render import control_track
     from tasks.avoiding import label_route
     from tasks.avoiding_pointmass import PointMassPhysics
     from tasks.registry import load_checkpoint
 
     ck = load_checkpoint(runs["slfm"][0])
-    physics = PointMassPhysics()
+    evaluation = TASK.on_physics(PointMassPhysics())
+    sim = evaluation.make()
     schedule = np.array([[1, 2, 0, 3]])
-    stored = schedule_paths(ck, physics, 0, schedule, np.array([1000]), 5)[0]
+    stored = schedule_paths(ck, TaskEvaluation(TASK, evaluation), 0, schedule, np.array([1000]), 5)[0]
     path = np.asarray(stored["path"], dtype=np.float32).reshape(-1, 2)
     row = pd.DataFrame([{"target": label_route(path[1:]), "schedule": "1203", "path_episode": 1000,
                          "path": stored["path"]}]).itertuples().__next__()
     meta = {"every": 5, "seed": 0, "source_noise": "stream"}
-    track = control_track(ck, row, meta, physics)
+    track = control_track(ck, TASK, row, meta, sim)
     assert track.length == len(path)
     steps = np.arange(1, track.length)
     assert np.array_equal(track.colours[steps], np.asarray(stored["path_handle"]))  # the handle of each step
     forged = row._replace(path=(path + np.float32(0.001)).reshape(-1).tolist())
     with pytest.raises(ReproductionError, match="does not give the stored path"):
-        control_track(ck, forged, meta, physics)
+        control_track(ck, TASK, forged, meta, sim)
     with pytest.raises(ReproductionError):
-        control_track(ck, row, {**meta, "seed": 1}, physics)  # another stream family
+        control_track(ck, TASK, row, {**meta, "seed": 1}, sim)  # another stream family
 
 
 # --- the crossing diagnostic ---------------------------------------------------------------------------

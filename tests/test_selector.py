@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protocols.control import rollout_schedules
+from protocols.control import TaskEvaluation, rollout_schedules
 from protocols.selector import SelectorBatch, SelectorEnv
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError, build
 from slfm_cli.core.train import train
+from tasks.avoiding_task import AvoidingTask
 from tasks.registry import get_task
 
 TINY = {"model": {"width": 16, "depth": 1, "head_depth": 0, "n_steps": 2},
@@ -29,6 +30,13 @@ def cks(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def bench(physics):
+    """The point-mass Avoiding evaluation the selector's episodes run on."""
+    task = AvoidingTask()
+    return TaskEvaluation(task, task.on_physics(physics))
+
+
 def play(env, episode, actions, target=None):
     obs, info = env.reset(options={"episode": episode, **({"target": target} if target else {})})
     trace, reward, done, i = [obs], 0.0, False, 0
@@ -40,42 +48,42 @@ def play(env, episode, actions, target=None):
 
 
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value")
-def test_passes_gymnasiums_env_checker(cks, physics):
+def test_passes_gymnasiums_env_checker(cks, physics, bench):
     from gymnasium.utils.env_checker import check_env
 
-    check_env(SelectorEnv(cks["slfm"], physics), skip_render_check=True)
+    check_env(SelectorEnv(cks["slfm"], bench), skip_render_check=True)
 
 
-def test_a_played_schedule_is_the_open_loop_schedule(cks, physics):
+def test_a_played_schedule_is_the_open_loop_schedule(cks, physics, bench):
     """Choosing handles slot by slot gives exactly the rollout `slfm control` scores for that schedule."""
-    env = SelectorEnv(cks["slfm"], physics, every=2, slots=3)
+    env = SelectorEnv(cks["slfm"], bench, every=2, slots=3)
     for episode, schedule in ((3, [0, 2, 1]), (8, [3, 3, 0]), (11, [1, 0, 2])):
         _, reward, info, decisions = play(env, episode, schedule, target="012")
-        ref = rollout_schedules(cks["slfm"], physics, 0, np.array([schedule]), np.array([episode]), every=2)
+        ref = rollout_schedules(cks["slfm"], bench, 0, np.array([schedule]), np.array([episode]), every=2)
         assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
         assert reward == float(ref.route[0] == "012" and ref.success[0])
         assert 1 <= decisions <= 3
 
 
-def test_with_zero_source_noise_a_played_schedule_is_the_deterministic_open_loop_one(cks, physics):
+def test_with_zero_source_noise_a_played_schedule_is_the_deterministic_open_loop_one(cks, physics, bench):
     """The selector forces the handle's mean as `slfm control --source-noise zero` does: the same rollout as
     the open-loop schedule, and, with the slots past any episode's end, the same on every stream."""
     schedule = [0, 1, 2, 3] * 13  # 52 slots x 5 calls
-    env = SelectorEnv(cks["slfm"], physics, slots=len(schedule), zero_noise=True)
+    env = SelectorEnv(cks["slfm"], bench, slots=len(schedule), zero_noise=True)
     traces = []
     for episode in (0, 7):
         trace, reward, info, _ = play(env, episode, schedule, target="012")
-        ref = rollout_schedules(cks["slfm"], physics, 0, np.array([schedule]), np.array([episode]), every=5,
+        ref = rollout_schedules(cks["slfm"], bench, 0, np.array([schedule]), np.array([episode]), every=5,
                                 zero_noise=True)
         assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
         traces.append(trace)
     np.testing.assert_array_equal(traces[0], traces[1])
-    drawn = SelectorEnv(cks["slfm"], physics, slots=len(schedule))
+    drawn = SelectorEnv(cks["slfm"], bench, slots=len(schedule))
     assert not np.array_equal(play(drawn, 0, schedule)[0], play(drawn, 7, schedule)[0])
 
 
-def test_same_episode_and_actions_give_the_same_trace(cks, physics):
-    env = SelectorEnv(cks["slfm"], physics)
+def test_same_episode_and_actions_give_the_same_trace(cks, physics, bench):
+    env = SelectorEnv(cks["slfm"], bench)
     a = play(env, 5, [1, 2, 3, 0])
     b = play(env, 5, [1, 2, 3, 0])
     np.testing.assert_array_equal(a[0], b[0])
@@ -84,8 +92,8 @@ def test_same_episode_and_actions_give_the_same_trace(cks, physics):
     assert c[0].shape[1] == a[0].shape[1] and not np.array_equal(a[0][-1], c[0][-1])
 
 
-def test_observation_holds_the_policy_state_target_and_slot(cks, physics):
-    env = SelectorEnv(cks["slfm"], physics, targets=("012", "101"))
+def test_observation_holds_the_policy_state_target_and_slot(cks, physics, bench):
+    env = SelectorEnv(cks["slfm"], bench, targets=("012", "101"))
     obs, info = env.reset(options={"episode": 0, "target": "101"})
     batch = env.batch
     route = obs[batch.obs_size:batch.obs_size + 24]
@@ -95,10 +103,10 @@ def test_observation_holds_the_policy_state_target_and_slot(cks, physics):
     assert env.reset(options={"episode": 7})[1]["target"] == env.reset(options={"episode": 7})[1]["target"]
 
 
-def test_refuses_methods_without_handles_and_bad_actions(cks, physics):
+def test_refuses_methods_without_handles_and_bad_actions(cks, physics, bench):
     with pytest.raises(ConfigError, match="no handles"):
-        SelectorBatch(cks["fm"], physics, 0)
-    env = SelectorEnv(cks["slfm"], physics)
+        SelectorBatch(cks["fm"], bench, 0)
+    env = SelectorEnv(cks["slfm"], bench)
     env.reset(options={"episode": 0})
     with pytest.raises(ValueError, match="action must lie in Discrete"):
         env.step(4)
@@ -173,29 +181,29 @@ def _noise_steering(ck, space: str):
 # the noise Box is the source's own scale (a fresh PPO actor, mean 0 and s.d. 1, samples the source), not [-1, 1]
 @pytest.mark.filterwarnings("ignore:.*we recommend using a symmetric and normalized space")
 @pytest.mark.parametrize("space", ["codebook", "continuous"])
-def test_the_noise_selector_passes_gymnasiums_env_checker(cks, physics, space):
+def test_the_noise_selector_passes_gymnasiums_env_checker(cks, bench, space):
     from gymnasium.utils.env_checker import check_env
 
     for method in ("fm", "slfm"):
-        env = SelectorEnv(cks[method], physics, steering=_noise_steering(cks[method], space))
+        env = SelectorEnv(cks[method], bench, steering=_noise_steering(cks[method], space))
         check_env(env, skip_render_check=True)
         if space == "continuous":
             assert env.action_space.shape == (cks[method].policy.initial_noise_dim,)
             assert env.action_space.high.max() == 3.0
 
 
-def test_a_played_noise_schedule_is_the_open_loop_noise_schedule(cks, physics):
+def test_a_played_noise_schedule_is_the_open_loop_noise_schedule(cks, physics, bench):
     from protocols.control import Plans
 
     for space in ("codebook", "continuous"):
         steering = _noise_steering(cks["fm"], space)
-        env = SelectorEnv(cks["fm"], physics, every=2, slots=3, steering=steering)
+        env = SelectorEnv(cks["fm"], bench, every=2, slots=3, steering=steering)
         d = steering.noise_dim
         actions = [1, 3, 0] if space == "codebook" else [np.full(d, 0.5, np.float32), np.zeros(d, np.float32),
                                                           np.full(d, -1.0, np.float32)]
         _, reward, info, _ = play(env, 5, actions, target="012")
         noise = steering.atoms[np.array(actions)] if space == "codebook" else np.stack(actions).astype(np.float64)
-        ref = rollout_schedules(cks["fm"], physics, 0, Plans(np.full((1, 3), -1), noise[None]), np.array([5]), 2)
+        ref = rollout_schedules(cks["fm"], bench, 0, Plans(np.full((1, 3), -1), noise[None]), np.array([5]), 2)
         assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
 
 

@@ -182,7 +182,7 @@ GOLDEN = {  # recorded from this very run (torch 2.13 CPU); rows: the first four
 
 
 def test_golden_crossing_run(tmp_path):
-    from protocols.crossing_eval import sample_crossing
+    from tasks.crossing import sample_crossing
 
     cfg = tiny_cfg("slfm", seed=0, train={"epochs": 3, "batch_size": 128})
     run(cfg, tmp_path)

@@ -16,3 +16,18 @@ def train_avoiding(root, methods=("slfm", "fm")) -> dict:
         cfg = task.resolve(build("avoiding", method, 0, task.defaults(), overrides=AVOIDING), None)
         train(cfg, task.dataset(cfg, None), root / method, progress=False)
     return {m: root / m for m in methods}
+
+
+def avoiding_intervene(ck, where, out, tag, decision: str = "band", depths=(), progress: bool = False, **cfg):
+    """`protocols.intervene.intervene` on Avoiding as `slfm intervene` runs it: the protocol of `decision` and
+    `depths` (its rule family's entropy threshold unless `cfg` gives one) on `where`, a physics or an Evaluation."""
+    from protocols.intervene import InterveneConfig, intervene
+    from slfm_cli.core.task_contract import Evaluation
+    from tasks.avoiding_task import AvoidingTask
+
+    task = AvoidingTask()
+    protocol = task.protocol({"decision": decision, "depths": ",".join(f"{y:g}" for y in depths) or None})
+    evaluation = where if isinstance(where, Evaluation) else task.on_physics(where)
+    config = InterveneConfig(**{"entropy_threshold": protocol.entropy_threshold, **cfg,
+                                "task_options": protocol.options})
+    return intervene(ck, task, config, protocol, evaluation, out, tag, progress=progress)

@@ -63,10 +63,11 @@ def training_machines(ck: Checkpoint) -> list[dict]:
     """The machines that trained a checkpoint's epochs: [{"machine", "first_epoch", "last_epoch", "recorded"}]. A
     checkpoint saved before they were recorded names the machine of its last save for all its epochs
     (`recorded` false: a run resumed elsewhere would have had other machines for some)."""
-    found = ck.meta.get("training_machines")
+    meta = getattr(ck, "meta", None) or {}
+    found = meta.get("training_machines")
     if isinstance(found, list) and found:
         return found
-    return [{"machine": ck.meta.get("machine"), "first_epoch": 1, "last_epoch": int(ck.epoch), "recorded": False}]
+    return [{"machine": meta.get("machine"), "first_epoch": 1, "last_epoch": int(ck.epoch), "recorded": False}]
 
 
 def add_training_machine(machines: list[dict], first_epoch: int, last_epoch: int) -> list[dict]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
@@ -14,6 +15,18 @@ import pyarrow.parquet as pq
 from .provenance import stamp
 
 META_KEY = b"slfm"
+
+# A table kind's schema, declared beside the code that writes it and read by `slfm report`: the columns the
+# report reads and the dtype each must have (checked, never cast; no missing values unless ANY or FLOAT_NA),
+# and the columns that name one row (a key that occurs twice is one row counted twice).
+STR, INT, BOOL, FLOAT, ANY = "string", "integer", "bool", "float", "present"
+FLOAT_NA = "float (NaN where not measured)"
+
+
+@dataclass(frozen=True)
+class TableSchema:
+    columns: dict[str, str]
+    row_key: tuple[str, ...] = ()
 
 
 class TableError(ValueError):

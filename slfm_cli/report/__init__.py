@@ -1,58 +1,104 @@
 """`slfm report`: every aggregate is computed here, from stored per-sample/per-episode tables.
 
-One module per section (crossing, avoiding, mi, protocol, sources, pusht, control, videos), the shared
-helpers in `common`, the reading of the tables in `loading`; `build_report` is the one entry.
+One module per section (crossing, avoiding, mi, protocol, sources, pusht, control, videos, and `generic` for a
+task without sections of its own), the shared helpers in `common`, the reading of the tables in `loading`;
+`build_report` is the one entry, and each task chooses its sections (`Task.report`).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from .avoiding import avoiding_section
-from .avoiding import training_length_section as avoiding_training_length_section
-from .common import GROUP, write_text
+from .common import write_text
 from .control import control_section
-from .crossing import crossing_section
 from .loading import collect
-from .mi import mi_section, mi_table
-from .protocol import intervention_section
 from .provenance import provenance_section
-from .pusht import pusht_intervention_section, pusht_section, training_length_section
 from .scorecard import scorecard_section
-from .sensitivity import sensitivity_section
-from .sources import sources_section
 from .videos import videos_section
 
 __all__ = ["build_report", "collect"]
 
 
-def build_report(dirs: list[Path], out: Path) -> str:
-    tables = collect(dirs)
-    sections = ["# slfm report"]
-    derived: dict = {}  # tables computed here that later sections read too
-    if "crossing_samples" in tables:
-        sections.append(crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out))
-    if "avoiding_episodes" in tables:
-        sections.append(avoiding_section(tables["avoiding_episodes"], tables.get("avoiding_steps"), out))
-        sections.append(avoiding_training_length_section(tables["avoiding_episodes"], out))
-        derived["mi"] = mi_table(tables["avoiding_episodes"])
+def _crossing(tables: dict, out: Path) -> tuple[list[str], dict]:
+    from .crossing import crossing_section
+
+    if "crossing_samples" not in tables:
+        return [], {}
+    return [crossing_section(tables["crossing_samples"], tables.get("crossing_paths"), out)], {}
+
+
+def _avoiding(tables: dict, out: Path) -> tuple[list[str], dict]:
+    """The paper's Avoiding results, the handle/route mutual information, the same-prefix protocol, the
+    sensitivity sweeps and the source separation."""
+    from .avoiding import avoiding_section, training_length_section
+    from .common import GROUP
+    from .mi import mi_section, mi_table
+    from .protocol import intervention_section
+    from .sensitivity import sensitivity_section
+    from .sources import sources_section
+
+    episodes, pairs = tables.get("avoiding_episodes"), tables.get("avoiding_interventions")
+    sections, derived = [], {}
+    if episodes is not None:
+        sections += [avoiding_section(episodes, tables.get("avoiding_steps"), out),
+                     training_length_section(episodes, out)]
+        derived["mi"] = mi_table(episodes)
         sections.append(mi_section(derived["mi"], out))
-    if "avoiding_interventions" in tables:
-        sections.append(intervention_section(tables["avoiding_interventions"], out))
-    if "avoiding_episodes" in tables:
-        sections.append(sensitivity_section(tables["avoiding_episodes"], tables.get("avoiding_interventions"), out))
+    if pairs is not None:
+        sections.append(intervention_section(pairs, out))
+    if episodes is not None:
+        sections.append(sensitivity_section(episodes, pairs, out))
     if "avoiding_sources" in tables:
-        sections.append(sources_section(tables["avoiding_sources"], tables.get("avoiding_interventions"), GROUP,
-                                        "D3IL Avoiding", out))
+        sections.append(sources_section(tables["avoiding_sources"], pairs, GROUP, "D3IL Avoiding", out))
+    return sections, derived
+
+
+def _pusht(tables: dict, out: Path) -> tuple[list[str], dict]:
+    """The paper's PushT column, training length, the contact-strategy protocol and the source separation."""
+    from .pusht import pusht_intervention_section, pusht_section, training_length_section
+    from .sources import sources_section
+
+    sections = []
     if "pusht_episodes" in tables:
-        sections.append(pusht_section(tables["pusht_episodes"]))
-        sections.append(training_length_section(tables["pusht_episodes"], out))
+        sections += [pusht_section(tables["pusht_episodes"]), training_length_section(tables["pusht_episodes"], out)]
     if "pusht_interventions" in tables:
         sections.append(pusht_intervention_section(tables["pusht_interventions"], out))
     if "pusht_sources" in tables:
         sections.append(sources_section(tables["pusht_sources"], None, ["recipe"], "PushT"))
-    if "avoiding_control" in tables:
-        sections.append(control_section(tables["avoiding_control"], out))
+    return sections, {}
+
+
+# The paper's sections of its tasks; every other task reports through Task.report or the generic sections.
+PAPER_SECTIONS = {"crossing": _crossing, "avoiding": _avoiding, "pusht": _pusht}
+
+
+def task_report(task, tables: dict, out: Path) -> tuple[list[str], dict]:
+    from .generic import task_sections
+
+    own = task.report(tables, out)
+    if own is not None:
+        return own
+    if task.name in PAPER_SECTIONS:
+        return PAPER_SECTIONS[task.name](tables, out)
+    return task_sections(task, tables, out)
+
+
+def build_report(dirs: list[Path], out: Path) -> str:
+    """Every task's own sections (Task.report, in the registry's order), route control of every task, the
+    scorecard, the videos and the provenance of pooled rows; written to out/report.md."""
+    from tasks.registry import get_task, task_names
+
+    tables = collect(dirs)
+    present = [name for name in task_names() if any(kind.rpartition("_")[0] == name for kind in tables)]
+    sections = ["# slfm report"]
+    derived: dict = {}  # tables computed by a task's sections that the scorecard reads too
+    for name in present:
+        own, found = task_report(get_task(name), tables, out)
+        sections += own
+        derived.update(found)
+    for name in present:
+        if f"{name}_control" in tables:
+            sections.append(control_section(tables[f"{name}_control"], out, get_task(name)))
     sections.append(scorecard_section({**tables, **derived}, out))
     sections.append(videos_section(dirs, out))
     sections.append(provenance_section(tables))

@@ -14,6 +14,7 @@ from .common import BACKEND_LABELS, GROUP, N_BOOTSTRAP, save_figure
 
 # The paper's selector results on D3IL Avoiding: joint route-and-task success over this many target routes.
 PAPER_BREADTH = {10: 1.0, 15: 0.933, 24: 0.917}
+PAPER_BREADTH_OF = {"avoiding": PAPER_BREADTH}  # per task: the paper has selector results on Avoiding only
 REACHED = 0.5  # a target counts as reached when its held-out success rate is at least this
 # One route-control form: the search, the schedule's shape, the source noise and the fit streams; with what the
 # selector sets (the interface and its noise space), one route-control run's kind.
@@ -87,15 +88,18 @@ def controllability_gap_replicates(run_rows: pd.DataFrame, purpose: str, n_boot:
     return np.stack(per_seed_reps, axis=1)[np.arange(n_boot)[:, None], pick_seed].mean(1)
 
 
-def control_section(rows: pd.DataFrame, out: Path) -> str:
+def control_section(rows: pd.DataFrame, out: Path, task) -> str:
     rows = with_interface(rows)
-    lines = ["## Route control through the handle (D3IL Avoiding)", "",
-             "A selector chooses the handle every `every` policy calls for `slots` slots from the start; the "
-             "schedule of each target route is chosen on the fit episodes' streams and evaluated on held-out "
-             f"test streams. *Reached*: targets whose held-out route-and-task success is at least {REACHED}; "
-             "*Test success*: mean over targets of the held-out success rate; *Free*: the same rate for free "
-             "sampling. Breadth: the first N targets in order of their free-sampling frequency (most frequent "
-             "first), beside the paper's selector (100% over 10 routes, 93.3% over 15, 91.7% over 24). "
+    paper = PAPER_BREADTH_OF.get(task.name)
+    breadth_text = ("Breadth: the first N targets in order of their free-sampling frequency (most frequent first), "
+                    "beside the paper's selector (100% over 10 routes, 93.3% over 15, 91.7% over 24). "
+                    if paper else "")
+    lines = [f"## Route control through the handle ({task.label or task.name})", "",
+             f"A selector chooses the handle every `every` policy calls for `slots` slots from the start; the "
+             f"schedule of each target {task.outcome_name} is chosen on the fit episodes' streams and evaluated on "
+             f"held-out test streams. *Reached*: targets whose held-out {task.outcome_name}-and-task success is at "
+             f"least {REACHED}; *Test success*: mean over targets of the held-out success rate; *Free*: the same "
+             f"rate for free sampling. {breadth_text}"
              "*Reached (in-sample)*: targets whose success on the fit streams the schedule was chosen on is at "
              "least the same bar (the paper's fixed-start form scores where it chooses); *Fit streams*: how many "
              "streams the schedule was chosen on (one: the fixed-start form). *Source noise*: "
@@ -104,11 +108,21 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
              "drawn at the uniform 0.5), so a fully scheduled rollout is the same on every stream. *Interface*: "
              "what the selector sets, the handle, the initial source noise (a codebook of M atoms drawn once per "
              "run, or continuous vectors) or both.", ""]
-    for (backend, radius, preset), block in rows.groupby(GROUP, sort=False):
-        lines += [f"### {BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`", "",
+    # Avoiding's rows name a backend, an obstacle radius and a preset; another task's a backend and a recipe
+    group = GROUP if all(c in rows.columns for c in GROUP) else [c for c in ("backend", "recipe") if c in rows]
+    for values, block in rows.groupby(group, sort=False):
+        values = values if isinstance(values, tuple) else (values,)
+        if group == GROUP:
+            backend, radius, preset = values
+            heading = f"{BACKEND_LABELS.get(backend, backend)} backend, L3 radius {radius:g}, preset `{preset}`"
+        else:
+            heading = ", ".join(f"{k} `{v}`" for k, v in zip(group, values, strict=True))
+            backend, radius, preset = values[0], "", values[-1]
+        lines += [f"### {heading}", "",
                   "| Method | Interface | Search | Slots x calls | Source noise | Fit streams | Seeds | Targets "
                   "| Reached (held-out) | Reached (in-sample) | Test success | Fit success | Free "
-                  "| Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |", "|" + "---|" * 14]
+                  + ("| Breadth 10 / 15 / 24 (paper 1.000 / 0.933 / 0.917) |" if paper else "|"),
+                  "|" + "---|" * (14 if paper else 13)]
         for (method, search, slots, every, noise, n_fit, iface, space, atoms), g in block.groupby(
                 ["method", *RUN_KIND]):
             per_seed = []
@@ -132,10 +146,11 @@ def control_section(rows: pd.DataFrame, out: Path) -> str:
                          f"{int(n_fit) if searched else '—'} | {len(p)} | "
                          f"{int(p.targets.max())} | {reached_cell if searched else '—'} | "
                          f"{in_sample_cell if searched else '—'} | {fmt(p.test.mean())} | {fmt(p.fit.mean())} "
-                         f"| {fmt(p.free.mean())} | {breadth if searched else '—'} |")
+                         f"| {fmt(p.free.mean())} |" + (f" {breadth if searched else '—'} |" if paper else ""))
         lines.append("")
-        lines += interface_part(block, out, re.sub(r"[^A-Za-z0-9.]+", "_", f"{backend}-r{radius:g}-{preset}"))
-    shown = _figure_run(rows)
+        name = f"{backend}-r{radius:g}-{preset}" if group == GROUP else f"{task.name}-{'-'.join(map(str, values))}"
+        lines += interface_part(block, out, re.sub(r"[^A-Za-z0-9.]+", "_", name))
+    shown = _figure_run(rows) if task.name in PAPER_BREADTH_OF else None  # the figure draws Avoiding's course
     if shown is not None:
         route_figure(shown, out / "control_routes.png")
         first = shown.iloc[0]

@@ -10,7 +10,7 @@ from .common import mean_spread, ordered, save_figure
 
 
 def crossing_section(samples: pd.DataFrame, paths: pd.DataFrame | None, out: Path) -> str:
-    from protocols.crossing_eval import crossing_metrics
+    from tasks.crossing import crossing_metrics
 
     rows = []
     for (method, seed), g in samples.groupby(["method", "seed"]):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import re
@@ -14,63 +15,65 @@ import pyarrow.parquet as pq
 
 from ..core.config import changed_keys, preset_of, with_defaults
 from ..core.provenance import PINNED
-from ..core.tables import META_KEY, TableError, read_table
+from ..core.tables import ANY, BOOL, FLOAT, FLOAT_NA, INT, META_KEY, TableError, TableSchema, read_table
 from .control import with_interface
 
-# The kinds slfm writes as `KIND-METHOD-sSEED*.parquet` (deploy, sources, replay, control, intervene):
-# a file so named is ours, so losing its metadata or kind is refused, not skipped.
-SLFM_KINDS = ("crossing_samples", "crossing_paths", "crossing_sources", "avoiding_episodes", "avoiding_steps",
-              "avoiding_sources", "avoiding_control", "avoiding_interventions", "pusht_episodes", "pusht_steps",
-              "pusht_sources", "pusht_interventions", "replay_steps", "replay_episodes")
-_SLFM_NAME = re.compile(rf"({'|'.join(SLFM_KINDS)})-.+-s\d+(-.*)?\.parquet")
+# What a task's tables are called: `TASK_SUFFIX-METHOD-sSEED*.parquet`; a file so named is ours, so losing its
+# metadata or kind is refused, not skipped. A simulated task writes the first five, a sampling task its own.
+SIMULATED_TABLES = ("episodes", "steps", "interventions", "control", "sources")
+REPLAY_KINDS = ("replay_steps", "replay_episodes")
 
-STR, INT, BOOL, FLOAT, ANY = "string", "integer", "bool", "float", "present"
-FLOAT_NA = "float (NaN where not measured)"
-_SOURCES = {"method": STR, "seed": INT, "state": INT, "handle_a": INT, "handle_b": INT, "pi_entropy": FLOAT,
-            "sigma_a": FLOAT, "sigma_b": FLOAT, "mean_gap": FLOAT, "handle_shift_rms": FLOAT,
-            "noise_shift_rms": FLOAT, "lift_gap": FLOAT}
-# The columns the report reads from each table and the dtype each must have (checked, never cast;
-# no missing values unless ANY); a table of one of these kinds without them, or without rows, is
-# not a run's output and is refused by name.
-SCHEMA = {
-    "avoiding_episodes": {"method": STR, "seed": INT, "episode": INT, "success": BOOL, "collision": BOOL,
-                          "steps": INT, "route": STR},
-    "avoiding_steps": {"method": STR, "seed": INT, "episode": INT, "step": INT, "x": FLOAT, "y": FLOAT},
-    "avoiding_interventions": {"method": STR, "seed": INT, "state_id": INT, "intervention": STR, "handle_a": INT,
-                               "handle_b": INT, "route_a": STR, "route_b": STR, "success_a": BOOL,
-                               "success_b": BOOL, "future_sep_m": FLOAT},
-    "avoiding_sources": _SOURCES,
-    "avoiding_control": {"method": STR, "seed": INT, "target": STR, "search": STR, "slots": INT, "every": INT,
-                         "fit_episodes": INT, "fit_success": FLOAT_NA, "test_success": FLOAT_NA,
-                         "free_success": FLOAT_NA},
-    "crossing_samples": {"method": STR, "seed": INT, "kind": STR, "handle": INT, "a_x": FLOAT, "a_y": FLOAT},
-    "crossing_paths": {"method": STR, "seed": INT, "kind": STR, "handle": INT, "sample": INT, "step": INT,
-                       "x": FLOAT, "y": FLOAT},
-    "pusht_episodes": {"method": STR, "seed": INT, "episode": INT, "reset_seed": INT, "max_coverage": FLOAT,
-                       "success": BOOL, "steps": INT},
-    "pusht_interventions": {"method": STR, "seed": INT, "state_id": INT, "decision_rule": STR,
-                            "decision_step": INT, "decision_state": STR, "intervention": STR, "handle_a": INT,
-                            "handle_b": INT, "side_a": STR, "side_b": STR, "strategy_changed": BOOL,
-                            "future_sep_px": FLOAT, "block_sep_px": FLOAT, "agent_path": ANY, "block_path": ANY},
-    "pusht_sources": _SOURCES,
-}
-REQUIRED_COLUMNS = {kind: tuple(columns) for kind, columns in SCHEMA.items()}
 
-# The columns that name one row of a run (for interventions: one pair); with the labels below, a key
-# that occurs twice is one row counted twice (a copied, linked or duplicated table) and is refused.
-ROW_KEYS = {
-    "avoiding_episodes": ("method", "seed", "eval_seed", "episode"),
-    "avoiding_steps": ("method", "seed", "eval_seed", "episode", "step"),
-    "avoiding_interventions": ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"),
-    "avoiding_sources": ("method", "seed", "state", "handle_a", "handle_b"),
-    "avoiding_control": ("method", "seed", "search", "slots", "every", "source_noise", "fit_episodes", "interface",
-                         "noise_space", "atoms", "target"),
-    "crossing_samples": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample"),
-    "crossing_paths": ("method", "seed", "eval_seed", "state", "kind", "handle", "sample", "step"),
-    "pusht_episodes": ("method", "seed", "eval_seed", "episode"),
-    "pusht_interventions": ("method", "seed", "decision_rule", "state_id", "intervention", "handle_a", "handle_b"),
-    "pusht_sources": ("method", "seed", "state", "handle_a", "handle_b"),
-}
+@functools.cache
+def slfm_kinds() -> tuple[str, ...]:
+    """Every table kind of every registered task (names from the registry's metadata: no task is imported)."""
+    from tasks.registry import task_names
+
+    suffixes = (*SIMULATED_TABLES, "samples", "paths")
+    return (*(f"{t}_{x}" for t in task_names() for x in suffixes), *REPLAY_KINDS)
+
+
+@functools.cache
+def _slfm_name() -> re.Pattern:
+    return re.compile(rf"({'|'.join(slfm_kinds())})-.+-s\d+(-.*)?\.parquet")
+
+
+def table_schema(kind: str) -> TableSchema | None:
+    """The schema the writer of a kind declares (protocols/deploy, intervene, control, sources; a sampling task's
+    own), None for a kind the report reads no columns of."""
+    if kind in REPLAY_KINDS or kind == "train_log":
+        return None
+    from tasks.registry import get_task, task_names
+
+    task_name, _, suffix = kind.rpartition("_")
+    if task_name not in task_names():
+        return None
+    task = get_task(task_name)
+    if not task.simulated:
+        return task.sample_schemas.get(suffix)
+    if suffix == "episodes":
+        from protocols.deploy import episodes_schema
+
+        return episodes_schema(task)
+    if suffix == "steps":
+        from protocols.deploy import steps_schema
+
+        return steps_schema(task)
+    if suffix == "interventions":
+        from protocols.intervene import interventions_schema
+
+        return interventions_schema(task)
+    if suffix == "control":
+        from protocols.control import CONTROL_SCHEMA
+
+        return CONTROL_SCHEMA
+    if suffix == "sources":
+        from protocols.sources import SOURCES_SCHEMA
+
+        return SOURCES_SCHEMA
+    return None
+
+
 # The columns `collect` labels rows with: a report row never mixes their values.
 LABELS = ("backend", "l3_radius", "preset", "execute_steps", "window", "recipe")
 # A per-step table belongs to the deployment that wrote the episodes table of its tag.
@@ -117,15 +120,17 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
             except pa.ArrowException as exc:
                 raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
             _check_columns(path, kind, df)
-            if kind.startswith("avoiding_"):
+            task_name = kind.rpartition("_")[0]
+            if task_name == "avoiding":
                 df = _label_avoiding_rows(df, meta, path)
-            elif kind.startswith("pusht_"):
-                df = _label_pusht_rows(df, meta, path)
-            if kind == "avoiding_control" and "source_noise" not in df.columns:
+            elif kind not in REPLAY_KINDS and task_name not in ("", "crossing", "train"):
+                df = _label_recipe_rows(df, meta, path, task_name)  # PushT, and every plugin task
+            is_control = kind.endswith("_control")
+            if is_control and "source_noise" not in df.columns:
                 df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
-            if kind == "avoiding_control":
+            if is_control:
                 df = with_interface(df)
-            if kind == "avoiding_control" and "open_loop_fit_success" not in df.columns:
+            if is_control and "open_loop_fit_success" not in df.columns:
                 # a PPO table made before its selector was scored on the fit streams holds the elites' fit
                 # score there: the selector's in-sample score is not measured
                 df = df.assign(fit_success=df.fit_success.where(~df.search.str.startswith("ppo")))
@@ -142,9 +147,10 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
 
 
 def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
-    schema = SCHEMA.get(kind)
-    if schema is None:
+    declared = table_schema(kind)
+    if declared is None:
         return
+    schema = declared.columns
     missing = [c for c in schema if c not in df.columns]
     if missing:
         raise TableError(f"report: {path} is a {kind} table without the column(s) {', '.join(missing)}")
@@ -176,7 +182,8 @@ def _has_dtype(values: pd.Series, dtype: str) -> bool:
 
 
 def _row_keys(kind: str, df: pd.DataFrame, meta: dict) -> pd.DataFrame:
-    columns = [c for c in LABELS if c in df.columns] + list(ROW_KEYS.get(kind, ()))
+    declared = table_schema(kind)
+    columns = [c for c in LABELS if c in df.columns] + list(declared.row_key if declared is not None else ())
     # a table made before a key column existed: one value for all its rows (eval_seed from its metadata)
     return pd.DataFrame({c: df[c].to_numpy() if c in df.columns else [meta.get(c) if c == "eval_seed" else None]
                          * len(df) for c in columns})
@@ -188,7 +195,8 @@ def _describe(row: pd.Series) -> str:
 
 def _check_unique(kind: str, tables: list[_Table]) -> None:
     """No row key twice, within one table or across two."""
-    if kind not in ROW_KEYS:
+    declared = table_schema(kind)
+    if declared is None or not declared.row_key:
         return
     for t in tables:
         twice = t.keys.duplicated()
@@ -298,7 +306,7 @@ def _kind_or_fail(path: Path) -> str | None:
         raw = (pq.read_schema(path).metadata or {}).get(META_KEY)
     except (OSError, pa.ArrowException) as exc:
         raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
-    named = _SLFM_NAME.fullmatch(path.name)
+    named = _slfm_name().fullmatch(path.name)
     if raw is None:
         if named:
             raise TableError(f"report: {path} is named as an slfm {named.group(1)} table but carries no slfm "
@@ -413,16 +421,16 @@ def _recipe_parts(config: dict, task_defaults: dict) -> tuple[str, int]:
     return _preset(config, task_defaults, ignore=("epochs",)), int(config.get("train", {}).get("epochs", 0))
 
 
-def _label_pusht_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
-    """The training recipe of every PushT row (from the table's stored config)."""
+def _label_recipe_rows(df: pd.DataFrame, meta: dict, path: Path, task_name: str) -> pd.DataFrame:
+    """The training recipe (preset and epochs, from the table's stored config) of every row of a task's table."""
     config = meta.get("config") or {}
     if not isinstance(config, dict) or not all(isinstance(config.get(s, {}), dict)
                                                for s in ("model", "loss", "train")):
         raise TableError(f"report: {path} has corrupt slfm metadata (config is not a dict of sections)")
-    from tasks.pusht_task import PushTTask
+    from tasks.registry import get_task
 
     try:
-        preset, epochs = _recipe_parts(config, PushTTask().defaults())
+        preset, epochs = _recipe_parts(config, get_task(task_name).defaults())
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
     return df.assign(recipe=f"{preset}, {epochs} epochs", recipe_preset=preset, epochs=epochs)

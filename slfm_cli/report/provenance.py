@@ -9,12 +9,8 @@ from ..core.methods import label as method_label
 from .common import GROUP
 from .control import RUN_KIND
 
-# The key of a report row per kind of table (beside GROUP and the method): the rows it pools over seeds.
-ROW_KEYS = {
-    "avoiding_episodes": [], "avoiding_interventions": ["window"], "avoiding_control": RUN_KIND,
-    "avoiding_sources": [], "pusht_episodes": ["recipe"], "pusht_interventions": ["recipe"],
-    "crossing_samples": [],
-}
+# The key of a report row per table suffix (beside GROUP, the recipe and the method): the rows it pools over seeds.
+ROW_KEYS = {"episodes": [], "interventions": ["window"], "control": RUN_KIND, "sources": [], "samples": []}
 
 
 def _where(machine: str, trained_on: str) -> str:
@@ -27,14 +23,16 @@ def _where(machine: str, trained_on: str) -> str:
 def mixed_rows(tables: dict[str, pd.DataFrame]) -> list[dict]:
     """One entry per report row whose seeds' tables differ in `made_with`, `machine` or `trained_on`."""
     found = []
-    for kind, extra in ROW_KEYS.items():
-        df = tables.get(kind)
-        if df is None or "made_with" not in df.columns:
+    suffixes = list(ROW_KEYS)
+    for kind, df in sorted(tables.items(), key=lambda item: _kind_order(item[0], suffixes)):
+        extra = ROW_KEYS.get(kind.rpartition("_")[2])
+        if extra is None or "made_with" not in df.columns:
             continue
         if "trained_on" not in df.columns:
             df = df.assign(trained_on="unrecorded")
         df = df.assign(where=[_where(m, t) for m, t in zip(df.machine, df.trained_on, strict=True)])
-        keys = [k for k in (*(GROUP if kind.startswith("avoiding_") else []), *extra, "method") if k in df.columns]
+        group = GROUP if all(c in df.columns for c in GROUP) else []  # a setting where the rows name one
+        keys = [k for k in (*group, "recipe", *extra, "method") if k in df.columns]
         for values, g in df.groupby(keys, sort=True, dropna=False):
             per_seed = g.drop_duplicates(["seed", "made_with", "where"])
             if per_seed.made_with.nunique() < 2 and per_seed["where"].nunique() < 2:
@@ -43,6 +41,16 @@ def mixed_rows(tables: dict[str, pd.DataFrame]) -> list[dict]:
                                                         strict=True)),
                           "made": per_seed.groupby(["made_with", "where"]).seed.apply(sorted).to_dict()})
     return found
+
+
+def _kind_order(kind: str, suffixes: list[str]) -> tuple:
+    """Tasks in the registry's order (D3IL Avoiding, the paper's main task, first), then the table suffixes'."""
+    from tasks.registry import task_names
+
+    names = ["avoiding", *[t for t in task_names() if t != "avoiding"]]
+    task, _, suffix = kind.rpartition("_")
+    return (names.index(task) if task in names else len(names), task,
+            suffixes.index(suffix) if suffix in suffixes else len(suffixes))
 
 
 def provenance_section(tables: dict[str, pd.DataFrame]) -> str:

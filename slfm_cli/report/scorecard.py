@@ -718,7 +718,7 @@ def _crossing_difference(tables, claim: Claim) -> list[Measured]:
 
 
 def _crossing_per_seed(tables, method: str, metric: str) -> np.ndarray | None:
-    from protocols.crossing_eval import crossing_metrics
+    from tasks.crossing import crossing_metrics
 
     samples = tables.get("crossing_samples")
     if samples is None or not (samples.method == method).any():
