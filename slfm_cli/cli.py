@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import errno
+import operator
 import os
+import posixpath
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -279,7 +281,9 @@ def train(
         cfg = t.resolve(config_mod.build(task_name, "slfm", 0, t.defaults(), preset, toml, overrides), data)
         if cfg.task != t.name:
             raise config_mod.ConfigError(f"the config names task '{cfg.task}' but trains '{t.name}'")
-        config_mod.check_training_memory(cfg, checked_method(cfg.method).weight_lower_bound(cfg))
+        method_cls = checked_method(cfg.method)
+        method_cls.check_config(cfg)
+        config_mod.check_training_memory(cfg, method_cls.weight_lower_bound(cfg))
         out = _output_dir(out, "--out")
         model_file = out / "model.safetensors"
         if model_file.exists() and not resume:
@@ -811,7 +815,9 @@ def _check_sweep_configs(task: str, methods: list[str], seed: int, preset: str |
     defaults, overrides = get_task(task).defaults(), parse_sets(items)
     for method in methods:
         cfg = build(task, method, seed, defaults, preset, None, overrides)
-        check_training_memory(cfg, checked_method(method).weight_lower_bound(cfg))
+        method_cls = checked_method(method)
+        method_cls.check_config(cfg)
+        check_training_memory(cfg, method_cls.weight_lower_bound(cfg))
 
 
 def _check_sweep_protocol(task: str, states: int, window: int, depths: str | None,
@@ -877,6 +883,7 @@ def sweep(
     try:
         from slfm_cli.core.config import ConfigError, check_seed
         from slfm_cli.core.methods import method_names
+        from slfm_cli.storage import is_url
         from slfm_cli.sweep import DEPLOY_ONLY_KEY, SweepJob, parse_vary
         from slfm_cli.sweep import sweep as run_sweep
 
@@ -928,9 +935,19 @@ def sweep(
             if own in deploy_steps:
                 raise ConfigError(f"--vary {DEPLOY_ONLY_KEY}={own} is the base runs' own step count: their base "
                                   "deployment (the same sweep without --vary) is that point")
-        runs, results = _output_dir(runs, "--runs"), _output_dir(results, "--results")
+            for n in deploy_steps:  # what `deploy --steps N` checks, for every method, before any job
+                _check_sweep_configs(task, names, seed_list[0], preset, [*set_, f"{DEPLOY_ONLY_KEY}={n}"])
+        stored = address is not None or is_url(str(runs)) or is_url(str(results))
+        if stored:  # storage every node reaches; relative paths are the driver's
+            runs, results = _storage_location(runs, "--runs"), _storage_location(results, "--results")
+            join = posixpath.join
+            data = data.resolve() if data is not None else None
+        else:
+            runs, results = _output_dir(runs, "--runs"), _output_dir(results, "--results")
+            join = operator.truediv
         trained = [c for c in changes if not c.startswith(f"{DEPLOY_ONLY_KEY}=")]
-        where = [(runs / c, _output_dir(results / c, "--results"), (c,)) for c in trained]
+        folder = (lambda loc, option: loc) if stored else _output_dir
+        where = [(join(runs, c), folder(join(results, c), "--results"), (c,)) for c in trained]
         if not changes:
             where = [(runs, results, ())]
         jobs = [SweepJob(task, m, s, r, t, preset, (*set_, *change), episodes, s in with_steps,
@@ -940,7 +957,7 @@ def sweep(
         jobs += [SweepJob(task, m, s, runs, results, preset, tuple(set_), episodes, s in with_steps, 0,
                           intervene_window, None, None, threads, data, deploy_steps)
                  for m in names for s in seed_list if deploy_steps]
-        where += [(runs, _output_dir(results / f"{DEPLOY_ONLY_KEY}={n}", "--results"), ()) for n in deploy_steps]
+        where += [(runs, folder(join(results, f"{DEPLOY_ONLY_KEY}={n}"), "--results"), ()) for n in deploy_steps]
         codes = run_sweep(jobs, workers, address, cpus_per_job)
     except _known_errors() as exc:
         _fail(str(exc))
@@ -949,8 +966,46 @@ def sweep(
         typer.echo(f"{name}: {'ok' if not any(c) else 'failed (exit codes ' + str(c) + ')'}")
     if failed:
         raise typer.Exit(code=1)
-    if report_:
-        report([t for _, t, _ in where], results)
+    if not report_:
+        return
+    if not stored or not is_url(results):
+        report([Path(t) for _, t, _ in where], Path(results))
+        return
+    _report_stored([t for _, t, _ in where], results)
+
+
+def _storage_location(value, option: str) -> str:
+    """A sweep's folder on storage: a URL as given, or a local path made absolute against the driver's
+    folder and checked as --out is (a cluster's nodes must see it too: checked before any job runs)."""
+    from slfm_cli.storage import is_url
+
+    text = str(value)
+    if is_url(text):
+        return text.rstrip("/")
+    return str(_output_dir(Path(text).resolve() if text else text, option))
+
+
+def _report_stored(folders: list[str], results: str) -> None:
+    """`slfm report` over tables on storage: they are copied into a temporary folder, reported there, and
+    report.md and its figures are stored beside them."""
+    import tempfile
+
+    from slfm_cli.storage import Storage
+
+    with tempfile.TemporaryDirectory(prefix="slfm-report-") as tmp:
+        local = []
+        for i, location in enumerate(folders):
+            store, into = Storage(location), Path(tmp) / f"tables-{i}"
+            into.mkdir()
+            for name in store.files():
+                if "/" not in name and name.endswith(".parquet") and not name.startswith("."):
+                    store.download(name, into / name)
+            local.append(into)
+        out = Path(tmp) / "report"
+        report(local, out)
+        for path in sorted(out.iterdir()):
+            if path.is_file() and (path.name == "report.md" or path.suffix == ".png"):
+                Storage(results).upload(path, path.name)
 
 
 @app.command("methods")

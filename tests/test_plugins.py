@@ -136,7 +136,7 @@ BAD_NEEDLES = {
     "incomplete": "does not implement sample",
     "own_random": "draws random numbers of its own",
     "private_generator": "gives different results for the same draws",
-    "crashes": "fails on a tiny batch: RuntimeError: shapes do not fit",
+    "crashes": "fails on a probe batch of 64 rows: RuntimeError: shapes do not fit",
 }
 
 

@@ -12,7 +12,7 @@ as for every method.
 The schedules are diffusers' (`DDPMScheduler.add_noise` for training, `DDIMScheduler.step` for
 sampling); `DDIMScheduler.step` takes the caller's `variance_noise`, so no sampler draws a number
 of its own. Two methods, one per sampler, over `model.n_steps` evenly spaced timesteps (default
-10, as the flow methods' Euler steps):
+10, as the flow methods' Euler steps; at most DIFFUSION_STEPS, refused above):
 - `dp`: DDIM, deterministic (eta = 0); the only noise is the initial a_T, `eps` (B, d_a);
 - `dp-ddpm`: ancestral (eta = 1: DDPM's posterior variance), a fresh normal at every step, all
   supplied as `eps` (B, d_a * (n_steps + 1)); with n_steps = 100 it is DDPM's own ancestral sampler.
@@ -56,7 +56,16 @@ class DiffusionPolicy(Method):
                       clip_sample_range=CLIP_SAMPLE, prediction_type="epsilon")
         self.train_schedule = DDPMScheduler(**common, variance_type="fixed_small")
         self.sampler = DDIMScheduler(**common, set_alpha_to_one=True, steps_offset=0)
-        self.sampler.set_timesteps(min(cfg.model.n_steps, DIFFUSION_STEPS))
+        self.check_config(cfg)
+        self.sampler.set_timesteps(cfg.model.n_steps)
+
+    @classmethod
+    def check_config(cls, cfg: RunConfig) -> None:
+        """The sampler visits a subset of the DIFFUSION_STEPS timesteps the network was trained on: more
+        sampler steps than that cannot be honoured (they were once cut to DIFFUSION_STEPS without a word)."""
+        if cfg.model.n_steps > DIFFUSION_STEPS:
+            raise ConfigError(f"{cfg.method} samples with at most {DIFFUSION_STEPS} denoising steps (the timesteps "
+                              f"it is trained on), not {cfg.model.n_steps} (model.n_steps or deploy --steps)")
 
     def networks(self, cfg: RunConfig, obs_dim: int, act_dim: int) -> tuple[nn.Module, nn.Module]:
         """The state encoder and the noise predictor: the flow methods' residual MLPs."""

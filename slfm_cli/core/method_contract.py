@@ -36,10 +36,14 @@ What a method implements
   the intervention that changes the handle).
 - optionally `fit_source(actions, seed)` (a data-dependent source fitted before training, with
   randomness from `slfm_cli.core.rng` streams keyed by `seed`), `noise_dim` (how many normals
-  `sample` takes per row; a DDPM sampler that draws fresh noise at each of its steps asks for them
-  all here), `initial_noise_dim` (the leading part of `eps` that starts the sampler, what a noise
-  selector sets; default `noise_dim`) and `weight_lower_bound(cfg)` (for the memory check before
-  training).
+  `sample` takes per row, at most 65536; a DDPM sampler that draws fresh noise at each of its steps
+  asks for them all here), `initial_noise_dim` (the leading part of `eps` that starts the sampler,
+  what a noise selector sets; default `noise_dim`), `weight_lower_bound(cfg)` (for the memory check
+  before training) and `check_config(cfg)` (refuse a config the method cannot honour, e.g. more
+  sampler steps than it has).
+- names: the entry point's name names run folders and tables (letters, digits, . _ + -); `label`
+  is printable text without | ` < > (it stands in Markdown tables) and differs from every other
+  method's label and name; `change_kind` is not one of RESERVED_CHANGE_KINDS.
 
 What a method may not do
 ------------------------
@@ -47,8 +51,10 @@ Draw random numbers of its own or touch global random state (torch's, numpy's, P
 `random`) in `loss`, `sample` or `fit_source`: every number comes from the caller, so that a run
 repeats bit for bit, an episode draws the same alone or in a batch, and two branches that share a
 prefix share every draw until the intervention. The registry checks this when a method is first
-selected (a tiny loss and sample under a snapshot of the global generators, run twice) and refuses
-a method that changes global state or gives other numbers for the same draws. Each output row may
+selected (the contract's checks on a small policy at the commands' batch sizes and call counts, run
+twice under different global generator states) and on every call of a plugin's policy (the global
+generators must not move), and refuses a method that changes global state or gives other numbers
+for the same draws (`slfm_cli.core.methods`). Each output row may
 depend only on its own input row (`sample_rows` pads calls so that the numerical kernels keep
 this too). The harness checks every registered method against this contract
 (tests/test_method_contract.py).
@@ -92,6 +98,11 @@ class SampleOutput:
     path: torch.Tensor | None  # (n_steps + 1, B, d) the sampler's path, when requested
 
 
+# The intervention names the protocol gives its controls and the handle-free methods' interventions; a
+# method's `change_kind` must be none of them (its rows would be pooled with those)
+RESERVED_CHANGE_KINDS = ("same_handle", "same_noise", "noise_resample", "same_handle_new_noise")
+
+
 class Method(nn.Module, abc.ABC):
     """The base of every method: see the module docstring for the contract."""
 
@@ -122,6 +133,12 @@ class Method(nn.Module, abc.ABC):
         """A lower bound on the weights of the policy cfg builds (0: unknown, no memory check)."""
         del cfg
         return 0
+
+    @classmethod
+    def check_config(cls, cfg: RunConfig) -> None:
+        """Raise a ConfigError for a config this method cannot honour (checked before any training or
+        deployment, and by `slfm sweep` before any job)."""
+        del cfg
 
     def fit_source(self, actions: torch.Tensor, seed: int) -> None:
         """Fit a data-dependent source to the normalised training actions before training."""

@@ -31,8 +31,17 @@ def atomic_path(path: Path):
 
 def write_table(df: pd.DataFrame, path: Path, kind: str, config: dict | None = None,
                 extra: dict | None = None) -> Path:
-    """Write `df` to `path` (zstd Parquet), carrying kind, config, commit and versions."""
+    """Write `df` to `path` (zstd Parquet), carrying kind, config, commit and versions, and for a run's table
+    the method's package, version and source digest (`methods.method_source`: what `slfm sweep` compares)."""
     meta = {"kind": kind, "config": config, **stamp(), **(extra or {})}
+    if isinstance(config, dict) and isinstance(config.get("method"), str):
+        from .config import ConfigError
+        from .methods import method_source
+
+        try:
+            meta["method_source"] = method_source(config["method"])
+        except ConfigError:  # a method no longer registered (a table rewritten from an old run's config)
+            meta["method_source"] = None
     table = pa.Table.from_pandas(df, preserve_index=False)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            META_KEY: json.dumps(meta, sort_keys=True).encode()})
