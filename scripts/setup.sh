@@ -10,6 +10,7 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q "torch==2.13.0"  # the pin in pyproject.toml
-.venv/bin/python -m pip install -q -e ".[dev,docs]"  # docs: mkdocs, for the site CI builds
+# docs: mkdocs, for the site CI builds; ray: the multi-node sweep tests (tests/test_sweep_ray.py)
+.venv/bin/python -m pip install -q -e ".[dev,docs,ray]"
 # the example method plugin: the tests run it through the method contract and the commands
 .venv/bin/python -m pip install -q -e examples/slfm-noise-scaled

@@ -139,3 +139,42 @@ def test_the_unet_refuses_what_it_cannot_shape():
         _policy("dp-unet", chunk=3, act=8)
     with pytest.raises(ConfigError, match="multiple of 8"):
         _policy("dp-unet", chunk=4, act=8, width=12)
+
+
+# --- more sampler steps than the network was trained on: refused, never cut silently ----------------
+
+def test_more_sampler_steps_than_training_timesteps_are_refused():
+    from slfm_cli.core.methods import checked_method
+
+    for method in ("dp", "dp-ddpm"):
+        cfg = build("crossing", method, 0, get_task("crossing").defaults(),
+                    overrides={"model": {"n_steps": DIFFUSION_STEPS + 1}})
+        with pytest.raises(ConfigError, match=f"at most {DIFFUSION_STEPS} denoising steps"):
+            checked_method(method).check_config(cfg)
+        with pytest.raises(ConfigError, match=f"not {DIFFUSION_STEPS + 1}"):
+            build_policy(cfg, 1, 2)
+    cfg = build("crossing", "dp", 0, get_task("crossing").defaults(), overrides={"model": {"n_steps": DIFFUSION_STEPS}})
+    assert len(build_policy(cfg, 1, 2).sampler.timesteps) == DIFFUSION_STEPS  # the most it has: honoured
+
+
+def test_train_deploy_and_sweep_refuse_steps_a_diffusion_policy_cannot_take(tmp_path):
+    from cli_errors import single_error
+    from typer.testing import CliRunner
+
+    from slfm_cli.cli import app
+
+    runner = CliRunner()
+    tiny = ["--task", "crossing", "--seed", "0", "--epochs", "1", "--no-progress", "--set", "model.width=16",
+            "--set", "data.n_samples=64"]
+    single_error(runner.invoke(app, ["train", "--method", "dp", "--out", str(tmp_path / "big"), *tiny, "--set",
+                                     "model.n_steps=1000"]), "at most 100 denoising steps")
+    assert not (tmp_path / "big" / "model.safetensors").exists()
+    assert runner.invoke(app, ["train", "--method", "dp", "--out", str(tmp_path / "run"), *tiny]).exit_code == 0
+    single_error(runner.invoke(app, ["deploy", "--checkpoint", str(tmp_path / "run"), "--out", str(tmp_path / "res"),
+                                     "--steps", "101", "--samples", "10", "--no-progress"]),
+                 "at most 100 denoising steps", "not 101")
+    assert not list((tmp_path / "res").glob("*.parquet"))
+    single_error(runner.invoke(app, ["sweep", "--task", "crossing", "--methods", "fm,dp", "--seeds", "0", "--runs",
+                                     str(tmp_path / "runs"), "--results", str(tmp_path / "sw"), "--vary",
+                                     "model.n_steps=50,101"]), "not 101")
+    assert not (tmp_path / "runs").exists()

@@ -33,10 +33,11 @@ import functools
 import hashlib
 import importlib
 import importlib.metadata
-import inspect
 import random
 import re
+import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -256,11 +257,12 @@ def _source(entry: MethodEntry) -> dict[str, str]:
     digest = hashlib.sha256()
     modules = sorted({k.__module__ for k in cls.__mro__ if isinstance(k, type) and issubclass(k, Method)})
     for module in modules:
-        try:
-            text = inspect.getsource(importlib.import_module(module))
-        except (OSError, TypeError):  # no source (a compiled module): its name stands for it
-            text = ""
-        digest.update(f"{module}\0{text}\0".encode())
+        file = getattr(sys.modules.get(module), "__file__", None)
+        try:  # the file as it is now (not linecache's copy): an upgrade in place changes the digest
+            data = Path(file).read_bytes() if file else b""
+        except OSError:
+            data = b""
+        digest.update(module.encode() + b"\0" + hashlib.sha256(data).digest())
     try:
         version = importlib.metadata.version(entry.package)
     except importlib.metadata.PackageNotFoundError:
