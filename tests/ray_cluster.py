@@ -1,4 +1,4 @@
-"""A real Ray cluster of two nodes on this machine for the tests, reachable on the loopback address only.
+"""A real Ray cluster of two nodes on one machine for the tests, reachable on the loopback address only.
 
 Every process of it (the head's GCS, raylets, agents and workers, the sweep's driver) runs inside a
 network namespace of its own that holds nothing but `lo`: whatever a Ray process binds (the GCS and
