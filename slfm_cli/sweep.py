@@ -40,23 +40,9 @@ from .core.config import ConfigError
 from .storage import RECORDS, Storage, StorageError
 
 _SLFM = [sys.executable, "-c", "from slfm_cli.cli import main; main()"]
-# A job's commands on a cluster node: the same, in a process that dies with the job's worker (a worker
-# killed by SIGKILL leaves no training behind that would race its retry)
-_SLFM_TIED = [sys.executable, "-c", "from slfm_cli.sweep import tied_main; tied_main()"]
-PARENT_ENV = "SLFM_SWEEP_PARENT"
-
-
-def tied_main() -> None:
-    """`slfm` in a child that the kernel kills when its parent (the job's worker) dies."""
-    import ctypes
-    import signal
-
-    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    if str(os.getppid()) != os.environ.get(PARENT_ENV):  # the parent died before prctl took effect
-        os._exit(137)
-    from slfm_cli.cli import main
-
-    main()
+# A job's commands on a cluster node: the same, in a process that dies with the job's worker (slfm_cli/tied.py)
+_SLFM_TIED = [sys.executable, "-c", "from slfm_cli.tied import main; main()"]
+PARENT_ENV = "SLFM_SWEEP_PARENT"  # the pid the tied process checks its parent against
 
 
 def _join(base: Path | str, name: str) -> Path | str:

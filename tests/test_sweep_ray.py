@@ -210,7 +210,7 @@ def _worker_training(method_tag: str) -> int | None:
             status = Path(f"/proc/{entry}/status").read_text()
         except OSError:
             continue
-        if b"from slfm_cli.sweep import tied_main; tied_main()" in cmd and b"train" in cmd and \
+        if b"from slfm_cli.tied import main; main()" in cmd and b"train" in cmd and \
                 any(arg.endswith(method_tag.encode()) for arg in cmd):
             return int(next(line.split()[1] for line in status.splitlines() if line.startswith("PPid:")))
     return None
