@@ -259,7 +259,7 @@ COMMANDS = {
                         "--out", "tasks.crossing.sample_crossing"),
     "deploy avoiding": (lambda cks, tmp, out: ["deploy", "--checkpoint", cks["avoiding"], "--out", out,
                                                "--episodes", 2, "--no-progress"],
-                        "--out", "protocols.deploy.deploy_avoiding"),
+                        "--out", "protocols.deploy.deploy"),
     "intervene": (lambda cks, tmp, out: ["intervene", "--checkpoint", cks["avoiding"], "--out", out,
                                          "--no-progress"], "--out", "protocols.intervene.intervene"),
     "replay": (lambda cks, tmp, out: ["replay", "--setpoints", _setpoints(tmp), "--backend", "pointmass",
