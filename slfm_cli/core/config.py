@@ -44,6 +44,7 @@ BOUNDS: dict[str, tuple[int, int]] = {
     "train.epochs": (1, 10_000_000),
     "train.batch_size": (1, 10_000_000),
     "train.checkpoint_every": (1, 10_000_000),
+    "gym.max_steps": (0, 10_000_000),
 }
 # Every float value (and fixed_means entry) lies in [-MAX_FLOAT, MAX_FLOAT]: far inside float32's
 # 3.4e38, so none overflows when it becomes a tensor, and above any scale, weight or radius that means
@@ -139,6 +140,21 @@ class TrainConfig:
 
 
 @dataclass(frozen=True)
+class GymConfig:
+    """The generic gymnasium task (tasks/gym_task.py, `--task gym`): which env, which demonstrations, which
+    outcome labeller. A config stores this section only where it differs from these defaults, so the configs
+    (and run ids, and tables) of every other task are what they were before the section existed."""
+
+    env_id: str = ""  # a gymnasium id; "package:Env-v0" imports package first (which registers the env)
+    dataset: str = ""  # a LeRobotDataset (v2/v3) or Minari dataset folder; a relative path lies under the data root
+    format: str = "auto"  # "lerobot" | "minari" | "auto" (told apart by meta/info.json and metadata.json)
+    labeller: str = ""  # "module:function" mapping an episode's Trajectory to its outcome label (a short string)
+    max_steps: int = 0  # the episode horizon; 0: the env's registered max_episode_steps
+    obs_key: str = ""  # the state feature: "" = "observation.state" (LeRobot) or a dict observation's "observation"
+    action_key: str = ""  # "" = "action"
+
+
+@dataclass(frozen=True)
 class RunConfig:
     task: str = "crossing"
     method: str = "slfm"  # a name of the method registry (slfm_cli/core/methods.py), checked where it is used
@@ -148,9 +164,13 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    gym: GymConfig = field(default_factory=GymConfig)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        d = dataclasses.asdict(self)
+        if self.gym == GymConfig():  # see GymConfig
+            del d["gym"]
+        return d
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)
@@ -176,7 +196,8 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
 }
 
 _SECTIONS = {"model": ModelConfig, "loss": LossConfig, "data": DataConfig, "env": EnvConfig,
-             "train": TrainConfig}
+             "train": TrainConfig, "gym": GymConfig}
+GYM_FORMATS = ("auto", "lerobot", "minari")
 
 
 def _merge(base: dict, update: dict, where: str) -> dict:
@@ -218,7 +239,7 @@ def _check_type(where: str, default, value):
 
 
 def from_dict(d: dict[str, Any]) -> RunConfig:
-    base = RunConfig().to_dict()
+    base = dataclasses.asdict(RunConfig())
     merged = _merge(base, d, "")
     for name in _SECTIONS:
         for key, value in merged[name].items():
@@ -359,7 +380,7 @@ def build(
     """
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"unknown preset '{preset}' (choose from {', '.join(PRESETS)})")
-    d = RunConfig().to_dict()
+    d = dataclasses.asdict(RunConfig())
     d = _merge(d, {"task": task, "method": method, "seed": seed}, "")
     d = _merge(d, task_defaults, "")
     if preset:
@@ -460,6 +481,7 @@ def validate(cfg: RunConfig) -> None:
         (m.sigma_iso >= 0 and m.sigma_min > 0, "model.sigma_iso must be >= 0 and sigma_min > 0"),
         (m.source != "fixed" or m.fixed_sigma > 0, "model.fixed_sigma must be > 0"),
         (train.device in ("cpu", "cuda"), "train.device must be 'cpu' or 'cuda'"),
+        (cfg.gym.format in GYM_FORMATS, f"gym.format must be one of {', '.join(GYM_FORMATS)}"),
     ]
     for ok, message in checks:
         if not ok:
