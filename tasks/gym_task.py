@@ -333,6 +333,7 @@ class GymTask(Task):
     outcome_name = "outcome"
     outcome_labels = None
     metrics = ("return",)
+    episode_schema = {"reset_seed": "integer", "return": "float"}  # slfm_cli.core.tables' INT, FLOAT
     spec: GymSpec | None = None  # a plugin's fixed spec; None: the run config's [gym]
     action_padding = "edge"  # a chunk running past an episode's end repeats its last action ("zero": zeros)
     position: slice | None = None  # the observation entries paths and separations measure (None: the first two)
@@ -349,7 +350,7 @@ class GymTask(Task):
         if self._shape is None or spec != self.spec:
             self._shape, self._labeller = env_shape(spec), load_function(spec.labeller, "the outcome labeller")
             self.spec = spec
-            self.obs_dim, self.act_dim = self._shape.obs_dim, self._shape.act_dim
+            self.obs_dim, self.act_dim, self.horizon = self._shape.obs_dim, self._shape.act_dim, self._shape.horizon
         return self
 
     def configure(self, cfg: RunConfig) -> GymTask:
@@ -403,11 +404,11 @@ class GymTask(Task):
     def evaluation(self, cfg: RunConfig, options: dict[str, Any], data_root: Path | None) -> Evaluation:
         self.configure(cfg)
         spec = self._require_bound()
+        from slfm_cli.core.config import check_seed
+
         refuse_options(self.name, options, ("first_seed",))
-        first_seed = options.get("first_seed")
-        first_seed = DEFAULT_FIRST_SEED if first_seed is None else first_seed
-        if isinstance(first_seed, bool) or not isinstance(first_seed, int) or not 0 <= first_seed < 2**31:
-            raise ConfigError(f"--first-seed must be an integer in [0, 2**31), got {first_seed!r}")
+        first_seed = DEFAULT_FIRST_SEED if options.get("first_seed") is None else check_seed(options["first_seed"],
+                                                                                             "--first-seed")
         simulators: list[GymSimulator] = []
 
         def make() -> GymSimulator:
@@ -423,8 +424,12 @@ class GymTask(Task):
         return Evaluation(make=make, columns={"backend": spec.env_id}, protocol_columns={"backend": spec.env_id},
                           meta={"env_id": spec.env_id, "labeller": spec.labeller, "first_seed": first_seed,
                                 "horizon": self._shape.horizon, "gymnasium": version("gymnasium")},
-                          tag="" if first_seed == DEFAULT_FIRST_SEED else f"first{first_seed}",
+                          tag="" if first_seed == DEFAULT_FIRST_SEED else f"-t{first_seed}",
                           horizon=self._shape.horizon, release=release)
+
+    def stored_evaluation(self, meta: dict[str, Any], rows) -> dict[str, Any]:
+        first_seed = meta.get("first_seed", (meta.get("intervene") or meta.get("control") or {}).get("first_seed"))
+        return {} if first_seed is None else {"first_seed": int(first_seed)}
 
     def outcome_of(self, trajectory: Trajectory) -> str:
         """The labeller's label of one episode, checked to be a short one-line string."""

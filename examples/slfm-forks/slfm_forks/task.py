@@ -38,7 +38,9 @@ class ForksTask(GymTask):
     spec = GymSpec(env_id="slfm_forks:Forks-v0", dataset=str(dataset_folder()), labeller="slfm_forks:fork_label",
                    format="lerobot", max_steps=MAX_STEPS)
     position = slice(0, 2)
+    position_bounds = ((-1.0, 1.0), (0.0, 1.2))  # the arena
     default_episodes = 30
+    horizon = MAX_STEPS
 
     def defaults(self) -> dict[str, Any]:
         # two frames tell the agent its velocity's direction; 8-step chunks, 4 executed per call
