@@ -232,7 +232,8 @@ class KitchenSimulator:
     """A batch of FrankaKitchen-v1 episodes advanced together; finished episodes stay frozen.
 
     Row r runs on the pool's r-th env; restore writes each row's state into it (any env continues any
-    row exactly, see the module docstring), so a protocol's branches cost no replay."""
+    row exactly, see the module docstring), so a protocol's branches cost no replay. Resets run on a
+    scratch env of their own: `initial_state` leaves the batch being stepped as it is."""
 
     POSITION = POSITION
 
@@ -242,6 +243,7 @@ class KitchenSimulator:
         self.first_seed, self.max_steps = int(first_seed), int(max_steps)
         self.name = ENV_ID
         self._envs: list = []
+        self._scratch = None  # the env resets run on, so that making initial states leaves the batch's rows alone
         self._state = self._empty(0)
 
     def _env(self, row: int):
@@ -249,10 +251,15 @@ class KitchenSimulator:
             self._envs.append(make_kitchen_env())
         return self._envs[row]
 
+    def _reset_env(self):
+        if self._scratch is None:
+            self._scratch = make_kitchen_env()
+        return self._scratch
+
     def _empty(self, n: int) -> KitchenState:
         import mujoco
 
-        size = mujoco.mj_stateSize(self._env(0).model, mujoco.mjtState.mjSTATE_INTEGRATION) if n else 0
+        size = mujoco.mj_stateSize(self._reset_env().model, mujoco.mjtState.mjSTATE_INTEGRATION) if n else 0
         return KitchenState(reset_seed=np.zeros(n, dtype=np.int64), physics=np.zeros((n, size)),
                             last_robot_qpos=np.zeros((n, 9)), noise_rng=np.zeros((n, 6), dtype=np.uint64),
                             obs=np.zeros((n, OBS_DIM)), steps=np.zeros(n, dtype=np.int64),
@@ -285,8 +292,8 @@ class KitchenSimulator:
         seeds = self.first_seed + np.asarray(episodes, dtype=np.int64)
         state = self._empty(len(seeds))
         state.reset_seed[:] = seeds
+        env = self._reset_env()
         for r, seed in enumerate(seeds):
-            env = self._env(r)
             obs, _ = env.reset(seed=int(seed))
             state.obs[r] = obs["observation"]
             self._read(env, state, r)
@@ -344,6 +351,6 @@ class KitchenSimulator:
         return self._state
 
     def close(self) -> None:
-        for env in self._envs:
+        for env in [*self._envs, *([self._scratch] if self._scratch is not None else [])]:
             env.close()
-        self._envs = []
+        self._envs, self._scratch = [], None

@@ -113,6 +113,19 @@ def test_snapshot_take_restore_continue_bit_for_bit_on_any_env_of_the_pool():
         assert np.array_equal(getattr(got, name), getattr(want, name)), name
 
 
+def test_making_initial_states_leaves_the_running_batch_alone():
+    actions = random_actions(10, 2, seed=2)
+    sim = KitchenSimulator()
+    sim.restore(sim.initial_state(np.arange(2)))
+    for t, a in enumerate(actions):
+        if t == 5:
+            fresh = sim.initial_state(np.array([7, 8]))
+        sim.step(a)
+    _, alone = run(KitchenSimulator(), [0, 1], actions)
+    assert np.array_equal(sim.snapshot().physics, alone.physics)
+    assert fresh.reset_seed.tolist() == [7, 8] and fresh.steps.tolist() == [0, 0]
+
+
 def test_inactive_rows_neither_move_nor_count_a_step_and_the_horizon_ends_episodes():
     sim = KitchenSimulator(max_steps=3)
     sim.restore(sim.initial_state(np.arange(2)))
