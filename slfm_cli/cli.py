@@ -540,58 +540,34 @@ def sources(
 @app.command()
 def replay(
     out: Annotated[Path, typer.Option(help="Folder for the replay tables.", **OutOpt)],
-    task: Annotated[str, typer.Option(help="Task: avoiding.")] = "avoiding",
+    task: Annotated[str, typer.Option(help="Task whose simulator replays (avoiding).")] = "avoiding",
     setpoints: Annotated[Path | None, typer.Option(
-        help="Parquet of absolute commanded positions: columns episode, step, des_x, des_y.")] = None,
-    demos: Annotated[bool, typer.Option(help="Replay the recorded setpoints of the data root's demonstrations.")
+        help="avoiding: Parquet of absolute commanded positions: columns episode, step, des_x, des_y.")] = None,
+    demos: Annotated[bool, typer.Option(help="Replay the recorded commands of the data root's demonstrations.")
                      ] = False,
-    backend: Annotated[str, typer.Option(help="d3il | pointmass | auto (d3il when its model files are found).")
-                       ] = "auto",
-    l3_radius: Annotated[float, typer.Option(help="Level-3 obstacle radius: 0.025 (released) | 0.03.")] = 0.025,
+    backend: Annotated[str | None, typer.Option(
+        help="avoiding: d3il | pointmass | auto (default; d3il when its model files are found).")] = None,
+    l3_radius: Annotated[float | None, typer.Option(
+        help="avoiding: level-3 obstacle radius 0.025 (released, default) | 0.03.")] = None,
     data: DataOpt = None,
 ) -> None:
-    """Run commanded-position sequences open-loop from reset on an Avoiding backend (one batch)."""
+    """Run recorded command sequences open-loop from reset through a task's simulator (one batch)."""
     try:
-        from slfm_cli.core.config import BACKENDS, L3_RADII, ConfigError
+        from slfm_cli.core.config import ConfigError
         from slfm_cli.core.tables import write_table
+        from tasks.registry import get_task
 
-        if task != "avoiding":
-            raise ConfigError(f"replay supports --task avoiding only, not '{task}'")
         if (setpoints is None) == (not demos):
             raise ConfigError("give exactly one of --setpoints FILE.parquet and --demos")
-        if backend not in (*BACKENDS, "auto"):
-            raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)} or auto, got '{backend}'")
-        if l3_radius not in L3_RADII:
-            raise ConfigError(f"--l3-radius must be one of {L3_RADII}, got {l3_radius}")
-        from protocols.replay import read_setpoints, setpoints_from_table
-        from protocols.replay import replay as run_replay
-        from tasks.avoiding import make_physics
-        from tasks.avoiding_data import load_avoiding_demos
-        from tasks.data_root import avoiding_data_dir, d3il_models_dir
-
-        if backend == "auto":
-            backend = "d3il" if d3il_models_dir(data).is_dir() else "pointmass"
-        physics = make_physics(backend, l3_radius, data)  # refuses missing or altered model files first
-        try:
-            if demos:
-                loaded = load_avoiding_demos(avoiding_data_dir(data))
-                names, sequences, source = [d.name for d in loaded], [d.commanded for d in loaded], "demos"
-            else:
-                episodes, sequences = setpoints_from_table(read_setpoints(setpoints))
-                names, source = [str(e) for e in episodes], setpoints.stem
-            out = _output_dir(out, "--out")
-            steps_df, episodes_df = run_replay(physics, sequences)
-        finally:
-            physics.close()
-        episodes_df.insert(1, "name", names)
-        tag = f"{source}-{backend}-r{l3_radius:g}"
-        extra = {"backend": backend, "l3_radius": l3_radius, "source": str(setpoints) if setpoints else "demos"}
-        write_table(steps_df, out / f"replay_steps-{tag}.parquet", "replay_steps", None, extra)
-        write_table(episodes_df, out / f"replay_episodes-{tag}.parquet", "replay_episodes", None, extra)
+        replaying = get_task(task)
+        out = _output_dir(out, "--out")
+        result = replaying.replay(setpoints, {"backend": backend, "l3_radius": l3_radius}, data)
+        write_table(result.steps, out / f"replay_steps-{result.tag}.parquet", "replay_steps", None, result.meta)
+        write_table(result.episodes, out / f"replay_episodes-{result.tag}.parquet", "replay_episodes", None,
+                    result.meta)
     except _known_errors() as exc:
         _fail(str(exc))
-    typer.echo(f"replayed {len(episodes_df)} sequences on {backend}: success {episodes_df.success.mean():.3f}, "
-               f"collisions {int(episodes_df.collision.sum())} -> {out}")
+    typer.echo(f"{result.summary} -> {out}")
 
 
 @app.command()
@@ -962,6 +938,16 @@ def list_methods() -> None:
     for name in method_names():
         for entry in (e for e in entries if e.name == name):
             typer.echo(f"{name}\t{entry.package}\t{entry.target}")
+
+
+@app.command("tasks")
+def list_tasks() -> None:
+    """List the registered tasks (`--task` names): slfm's own and every installed plugin's."""
+    from tasks.registry import entry_of, task_names
+
+    for name in task_names():
+        entry = entry_of(name)
+        typer.echo(f"{name}\t{entry.package}\t{entry.target}")
 
 
 @app.command()

@@ -20,7 +20,15 @@ import numpy as np
 from slfm_cli.core.config import ConfigError, RunConfig
 from slfm_cli.core.data import Dataset, Episode, episodes_to_dataset
 from slfm_cli.core.tables import BOOL, FLOAT
-from slfm_cli.core.task_contract import DecisionRule, Evaluation, PairContext, ProtocolSetting, Task, refuse_options
+from slfm_cli.core.task_contract import (
+    DecisionRule,
+    Evaluation,
+    PairContext,
+    ProtocolSetting,
+    Replay,
+    Task,
+    refuse_options,
+)
 
 BAND = (-0.30, -0.02)
 DECISIONS = ("band", "depth")
@@ -111,6 +119,41 @@ class AvoidingTask(Task):
         first = lambda key: rows[key].iloc[0] if key in rows.columns and len(rows) else meta.get(key)  # noqa: E731
         return {"backend": str(first("backend")), "l3_radius": float(first("l3_radius")),
                 "allow_backend_change": True}
+
+    def replay(self, sequences: Path | None, options: dict[str, Any], data_root: Path | None) -> Replay:
+        """Commanded-position sequences (the demonstrations' recorded setpoints, or a user's table of columns
+        episode, step, des_x, des_y) sent from reset on a backend (`backend`: d3il | pointmass | auto, d3il when
+        its model files are found; `l3_radius`), all in one batch."""
+        from protocols.replay import read_setpoints, replay, setpoints_from_table
+        from slfm_cli.core.config import BACKENDS, L3_RADII
+        from tasks.avoiding import make_physics
+        from tasks.avoiding_data import load_avoiding_demos
+        from tasks.data_root import avoiding_data_dir, d3il_models_dir
+
+        refuse_options(self.name, options, ("backend", "l3_radius"))
+        backend, radius = options.get("backend") or "auto", options.get("l3_radius") or 0.025
+        if backend not in (*BACKENDS, "auto"):
+            raise ConfigError(f"--backend must be one of {', '.join(BACKENDS)} or auto, got '{backend}'")
+        if radius not in L3_RADII:
+            raise ConfigError(f"--l3-radius must be one of {L3_RADII}, got {radius}")
+        if sequences is not None:  # a bad table is refused before the simulator is built
+            episodes, commanded = setpoints_from_table(read_setpoints(sequences))
+            names, source = [str(e) for e in episodes], sequences.stem
+        if backend == "auto":
+            backend = "d3il" if d3il_models_dir(data_root).is_dir() else "pointmass"
+        physics = make_physics(backend, radius, data_root)  # refuses missing or altered model files first
+        try:
+            if sequences is None:
+                loaded = load_avoiding_demos(avoiding_data_dir(data_root))
+                names, commanded, source = [d.name for d in loaded], [d.commanded for d in loaded], "demos"
+            steps, episodes_df = replay(physics, commanded)
+        finally:
+            physics.close()
+        episodes_df.insert(1, "name", names)
+        meta = {"backend": backend, "l3_radius": radius, "source": str(sequences) if sequences else "demos"}
+        summary = (f"replayed {len(episodes_df)} sequences on {backend}: success {episodes_df.success.mean():.3f}, "
+                   f"collisions {int(episodes_df.collision.sum())}")
+        return Replay(steps, episodes_df, meta, f"{source}-{backend}-r{radius:g}", summary)
 
     def on_physics(self, physics, tag: str = "", owned: bool = False) -> Evaluation:
         """The evaluation on a backend's physics (closed with the evaluation when `owned`)."""

@@ -42,6 +42,9 @@ class PushTTask(Task):
                          "n_demos": 16},
                 "env": {"backend": BACKEND}}
 
+    def smallest_evaluation(self) -> dict[str, Any]:
+        return {"max_steps": 60}
+
     def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
         if cfg.env.backend not in (BACKEND, "auto"):
             raise ConfigError(f"PushT runs on the {BACKEND} simulator only (env.backend = '{cfg.env.backend}')")

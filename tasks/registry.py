@@ -28,6 +28,8 @@ BUILTIN_TASKS = {
     "crossing": "tasks.crossing:CrossingTask",
     "avoiding": "tasks.avoiding_task:AvoidingTask",
     "pusht": "tasks.pusht_task:PushTTask",
+    "kitchen": "tasks.kitchen_task:KitchenTask",
+    "gym": "tasks.gym_task:GymTask",
 }
 NAME = re.compile(r"[a-z][a-z0-9_]*")  # a task name is part of table kinds (`NAME_episodes`) and file names
 
@@ -106,9 +108,10 @@ def _load(entry: TaskEntry) -> Task:
     problems = []
     if task.name != entry.name:
         problems.append(f"its name is '{task.name}'")
+    sized_by_config = type(task).configure is not Task.configure  # its sizes are bound from a run config
     for attr_name in ("obs_dim", "act_dim"):
         value = getattr(task, attr_name, None)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        if not isinstance(value, int) or isinstance(value, bool) or value < (0 if sized_by_config else 1):
             problems.append(f"{attr_name} must be a positive integer, got {value!r}")
     if type(task).dataset is Task.dataset:
         problems.append("it does not implement dataset")
@@ -130,7 +133,7 @@ def load_checkpoint(path: Path, expect_task: str | None = None) -> checkpoint.Ch
     names (an edited header would otherwise fail only inside a rollout, as a broadcasting error)."""
     ck = checkpoint.load(path, expect_task=expect_task)
     try:
-        task = get_task(ck.cfg.task)
+        task = get_task(ck.cfg.task).configure(ck.cfg)
     except ConfigError as exc:
         raise checkpoint.CheckpointError(f"checkpoint {checkpoint.model_path(path)}: {exc}") from None
     want = {"obs_dim": (ck.cfg.data.obs_history, task.obs_dim, "obs_history"),

@@ -18,7 +18,9 @@ from slfm_cli.core.config import build
 from slfm_cli.core.train import train
 from tasks.registry import get_task, task_names
 
-SIMULATED = [name for name in task_names() if get_task(name).simulated]
+# The generic gymnasium task is bound to an env by a run's [gym] section: its plugin subclasses (the example's
+# forks) are what exercises it here.
+SIMULATED = [name for name in task_names() if get_task(name).simulated and name != "gym"]
 EPISODES = 6
 
 
@@ -33,7 +35,7 @@ def run(request, tmp_path_factory):
                            root / "data")
         train(cfg, task.dataset(cfg, root / "data"), root / method, progress=False)
         cks[method] = checkpoint.load(root / method)
-    with task.evaluation(cks["slfm"].cfg, {}, root / "data") as evaluation:
+    with task.evaluation(cks["slfm"].cfg, task.smallest_evaluation(), root / "data") as evaluation:
         yield task, evaluation, cks
 
 

@@ -130,6 +130,18 @@ class Evaluation:
 
 
 @dataclass(frozen=True)
+class Replay:
+    """What `slfm replay` writes: per env step and per sequence (`name` names each), the metadata both tables
+    carry, and the file tag naming the sequences and the setting they ran in."""
+
+    steps: Any  # pandas DataFrame
+    episodes: Any
+    meta: dict[str, Any]
+    tag: str
+    summary: str  # one line for the terminal
+
+
+@dataclass(frozen=True)
 class DecisionRule:
     """Where the same-prefix protocol takes a matched state: at the first policy call of a free episode at
     which `at(state, rows)` holds (evaluated just before the call, on the rollout state: observation
@@ -186,6 +198,15 @@ class Task:
     def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
         """cfg with whatever the task decides when a run starts (e.g. the simulator backend)."""
         return cfg
+
+    def configure(self, cfg: RunConfig) -> Task:
+        """This task for a run config: a task whose sizes or environment come from the config (the generic
+        gymnasium task's [gym] section) binds them here, before its sizes are read; default: itself."""
+        return self
+
+    def smallest_evaluation(self) -> dict[str, Any]:
+        """Evaluation options of the contract test's rollouts (a shorter horizon where episodes are long)."""
+        return {}
 
     def smallest_run(self, folder: Path) -> dict[str, Any]:
         """Config overrides of the smallest run that exercises this task without data files (tiny networks, a
@@ -263,6 +284,15 @@ class Task:
         """A sampling task's deployment (`simulated` false): {table name suffix: DataFrame}, written as
         `NAME_SUFFIX-TAG.parquet` of kind `NAME_SUFFIX`."""
         raise NotImplementedError
+
+    # -- open-loop replay (`slfm replay`) -----------------------------------------------------------
+    def replay(self, sequences: Path | None, options: dict[str, Any], data_root: Path | None) -> Replay:
+        """Recorded command sequences run open-loop from reset through the task's simulator, to check it
+        against the one the demonstrations were recorded on: the demonstrations' own (`sequences` None) or a
+        user's table. Default: refused, for a task whose demonstrations do not start from states its simulator
+        resets to (a replay from another start checks nothing)."""
+        raise ConfigError(f"task '{self.name}' has no open-loop replay: its demonstrations do not start from "
+                          "states its simulator resets to")
 
     # -- reporting ------------------------------------------------------------------------------
     def report(self, tables: dict[str, Any], out: Path) -> tuple[list[str], dict[str, Any]] | None:

@@ -7,7 +7,10 @@ task without sections of its own), the shared helpers in `common`, the reading o
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
+
+import pandas as pd
 
 from .common import write_text
 from .control import control_section
@@ -68,8 +71,44 @@ def _pusht(tables: dict, out: Path) -> tuple[list[str], dict]:
     return sections, {}
 
 
+def _kitchen(tables: dict, out: Path) -> tuple[list[str], dict]:
+    """The generic sections, the paper's 500-step completion summary and its handle/subtask heat map (figure B)."""
+    from tasks.kitchen_report import handle_subtask_correlation, handle_subtask_figure, kitchen_summary
+    from tasks.registry import get_task
+
+    from .generic import task_sections
+
+    sections, derived = task_sections(get_task("kitchen"), tables, out)
+    episodes = tables.get("kitchen_episodes")
+    if episodes is None:
+        return sections, derived
+    lines = ["## D4RL Kitchen: completion (500-step rollouts)", "",
+             "Per method, recipe and training seed: completed subtasks out of 7 (mean, and its s.d. over the "
+             "paper's seed offsets of eight environments each), the 4-target score (microwave, kettle, bottom "
+             "burner, light switch) and success (all four).", "",
+             "| Method | Recipe | Seed | Episodes | Seed offsets | Completed (of 7) | 4-target score | Success |",
+             "|---|---|---|---|---|---|---|---|"]
+    for recipe, g in episodes.groupby("recipe", sort=True):
+        for r in kitchen_summary(g).itertuples():
+            spread = "" if pd.isna(r.completed_sd) else f" ± {r.completed_sd:.2f}"
+            lines.append(f"| {r.method} | `{recipe}` | {r.seed} | {r.episodes} | {r.seed_offsets} | "
+                         f"{r.completed:.2f}{spread} | {r.four_target:.2f} | {r.success:.3f} |")
+    lines.append("")
+    for (recipe, method), g in episodes.groupby(["recipe", "method"], sort=True):
+        execute = int(g.execute_steps.iloc[0])
+        n_handles = int(max((max(h) for h in g.handles if len(h)), default=0)) + 1
+        if n_handles < 2:
+            continue
+        name = re.sub(r"[^A-Za-z0-9.]+", "_", f"kitchen_handles_{method}_{recipe}") + ".png"
+        handle_subtask_figure(handle_subtask_correlation(g, execute, n_handles), out / name,
+                              f"{method}, {recipe}")
+        lines += [f"`{name}`: the correlation of drawing each handle with working toward each subtask (the "
+                  f"paper's Kitchen figure B), {method}, `{recipe}`.", "", f"![{name}]({name})", ""]
+    return [*sections, "\n".join(lines)], derived
+
+
 # The paper's sections of its tasks; every other task reports through Task.report or the generic sections.
-PAPER_SECTIONS = {"crossing": _crossing, "avoiding": _avoiding, "pusht": _pusht}
+PAPER_SECTIONS = {"crossing": _crossing, "avoiding": _avoiding, "pusht": _pusht, "kitchen": _kitchen}
 
 
 def task_report(task, tables: dict, out: Path) -> tuple[list[str], dict]:

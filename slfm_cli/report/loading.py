@@ -431,8 +431,13 @@ def _label_recipe_rows(df: pd.DataFrame, meta: dict, path: Path, task_name: str)
 
     try:
         preset, epochs = _recipe_parts(config, get_task(task_name).defaults())
+        data = config.get("data", {})
+        execute = int(data.get("execute_steps", 1))
+        source, variant = str(data.get("source", "real")), str(data.get("variant", "default"))
     except (TypeError, ValueError, AttributeError, KeyError):
         raise TableError(f"report: {path} has corrupt slfm metadata (its config)") from None
-    return df.assign(recipe=f"{preset}, {epochs} epochs", recipe_preset=preset, epochs=epochs)
+    # the demonstrations it learned from: a claim on a benchmark's data reads only rows trained on it
+    return df.assign(recipe=f"{preset}, {epochs} epochs", recipe_preset=preset, epochs=epochs, execute_steps=execute,
+                     data_source=source, data_variant=variant)
 
 

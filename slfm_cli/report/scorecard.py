@@ -805,6 +805,28 @@ def _sensitivity_viable(tables, claim: Claim) -> list[Measured]:
     return out
 
 
+def _kitchen_completion_difference(tables, claim: Claim) -> list[Measured]:
+    """Completed subtasks (of 7, 500-step rollouts) of the claim's method minus the other's, per recipe, on rows
+    trained on a D4RL Kitchen dataset only: a scripted or test-recorded dataset is no measurement of the paper."""
+    from tasks.kitchen_data import D4RL_DATASETS
+
+    episodes = tables.get("kitchen_episodes")
+    if episodes is None or "data_source" not in episodes.columns:
+        return []
+    method, other = claim.params["method"], claim.params["other"]
+    dataset = episodes.data_variant.map(lambda v: D4RL_DATASETS.get(v, v))
+    d4rl = episodes[(episodes.data_source == "real") & dataset.isin(D4RL_DATASETS.values())]
+    out = []
+    for (variant, recipe), g in d4rl.groupby(["data_variant", "recipe"], sort=True):
+        a, b = g[g.method == method], g[g.method == other]
+        if a.empty or b.empty:
+            continue
+        label = f"Kitchen `{variant}`, recipe `{recipe}`"
+        diff, interval = _difference(a, b, "completed", "episode", f"scorecard/{claim.id}/{label}")
+        out.append(_direction(claim, label, diff, interval, _sides(a, b)))
+    return out
+
+
 def _not_run(tables, claim: Claim) -> list[Measured]:
     return []
 
@@ -819,11 +841,12 @@ MEASURES = {
     "control_interface_difference": _control_interface_difference,
     "crossing": _crossing, "crossing_difference": _crossing_difference,
     "sensitivity_difference": _sensitivity_difference, "sensitivity_viable": _sensitivity_viable,
+    "kitchen_completion_difference": _kitchen_completion_difference,
     "not_run": _not_run,
 }
 DIRECTION_MEASURES = {"avoiding_success_difference", "pusht_coverage_difference", "intervention_difference",
                       "crossing_difference", "sensitivity_difference", "control_interface_difference",
-                      "best_difference"}
+                      "best_difference", "kitchen_completion_difference"}
 OTHER_PRESET_MEASURES = {"avoiding_success_difference", "intervention_difference"}
 # Why a measure found nothing, where every claim it scores fails for the same reason (a claim's own wins).
 UNMEASURED_REASONS = dict.fromkeys(("sensitivity_difference", "sensitivity_viable"),
