@@ -24,7 +24,7 @@ from tasks.registry import get_task
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--task", default="avoiding", choices=["avoiding", "pusht"])
+    parser.add_argument("--task", default="avoiding", choices=["crossing", "avoiding", "pusht"])
     parser.add_argument("--preset", default="cpu")
     parser.add_argument("--method", default="slfm")
     parser.add_argument("--steps", type=int, default=60)
@@ -35,7 +35,8 @@ def main() -> None:
     args = parser.parse_args()
     task = get_task(args.task)
     overrides = config.parse_sets(args.set)
-    overrides.setdefault("data", {})["source"] = args.data
+    if args.task != "crossing":  # the crossing diagnostic's data is generated
+        overrides.setdefault("data", {})["source"] = args.data
     if args.estimator:
         overrides.setdefault("loss", {})["estimator"] = args.estimator
     cfg = config.build(args.task, args.method, 0, task.defaults(), args.preset, None, overrides)
@@ -67,7 +68,8 @@ def main() -> None:
         out.total.backward()
 
     result = {"task": args.task, "preset": args.preset, "method": args.method, "estimator": cfg.loss.estimator,
-              "batch": batch, "width": cfg.model.width, "depth": cfg.model.depth, "threads": torch.get_num_threads()}
+              "batch": batch, "width": cfg.model.width, "depth": cfg.model.depth, "threads": torch.get_num_threads(),
+              "weights": sum(p.numel() for p in policy.parameters())}
     for name, fn in (("bare_fwd_bwd", bare_step), ("harness_step", harness_step)):
         for i in range(args.warmup):
             fn(i)

@@ -792,7 +792,8 @@ def sweep(
     intervene_entropy_threshold: Annotated[float | None, typer.Option(
         help="The protocol's --entropy-threshold (default: slfm intervene's).")] = None,
     workers: Annotated[int, typer.Option(help="Local jobs at a time (process pool).")] = 2,
-    threads: Annotated[int, typer.Option(help="Torch threads per training job.")] = 1,
+    threads: Annotated[int, typer.Option(help="Torch threads per training job (0: one for a small network, "
+                                              "else the cores divided among --workers).")] = 1,
     address: Annotated[str | None, typer.Option(help="Ray cluster address; default: the local pool.")] = None,
     cpus_per_job: Annotated[float, typer.Option(help="CPUs Ray reserves per job.")] = 1.0,
     data: DataOpt = None,
@@ -824,8 +825,8 @@ def sweep(
         unknown = [m for m in names + protocol if m not in registered]
         if unknown or not names:
             raise ConfigError(f"--methods: unknown method(s) {', '.join(unknown) or '(none given)'}")
-        if workers < 1 or threads < 1 or episodes < 1 or intervene_states < 0:
-            raise ConfigError("--workers, --threads and --episodes must be >= 1, --intervene-states >= 0")
+        if workers < 1 or threads < 0 or episodes < 1 or intervene_states < 0:
+            raise ConfigError("--workers and --episodes must be >= 1, --threads and --intervene-states >= 0")
         seed_list, with_steps = ints(seeds, "--seeds"), set(ints(trajectory_seeds, "--trajectory-seeds"))
         if not seed_list:
             raise ConfigError(f"--seeds is empty ('{seeds}'): give comma-separated training seeds, e.g. 0,1,2")
@@ -834,7 +835,7 @@ def sweep(
         if episodes > MAX_EPISODES:
             raise ConfigError(f"--episodes must lie in [1, {MAX_EPISODES}], got {episodes}")
         if workers > 1024 or threads > 1024:  # a process pool starts its workers up front
-            raise ConfigError("--workers and --threads must lie in [1, 1024]")
+            raise ConfigError("--workers must lie in [1, 1024], --threads in [0, 1024]")
         changes = parse_vary(vary)
         fixed = {item.partition("=")[0].strip() for item in set_}
         both = sorted({c.partition("=")[0] for c in changes} & fixed)

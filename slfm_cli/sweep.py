@@ -39,6 +39,7 @@ from pathlib import Path
 from tasks.registry import get_task
 
 from .core.config import ConfigError
+from .core.threads import JOBS_ENV
 from .storage import RECORDS, Storage, StorageError
 
 _SLFM = [sys.executable, "-c", "from slfm_cli.cli import main; main()"]
@@ -467,6 +468,11 @@ def check_nodes_see(ray, locations: list[str]) -> None:
             store.remove(marker)
 
 
+def _share_cores(workers: int) -> None:
+    """In each pool worker: its commands divide the cores among the pool's workers (slfm_cli.core.threads)."""
+    os.environ[JOBS_ENV] = str(workers)
+
+
 def sweep(jobs: list[SweepJob], workers: int = 2, address: str | None = None,
           cpus_per_job: float = 1.0) -> dict[str, list[int]]:
     """Run every job; returns each job's exit codes keyed by its run folder.
@@ -476,7 +482,7 @@ def sweep(jobs: list[SweepJob], workers: int = 2, address: str | None = None,
     stored = any(not isinstance(job.runs, Path) or not isinstance(job.results, Path) for job in jobs)
     target = run_stored_job if stored or address is not None else run_job
     if address is None:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        with ProcessPoolExecutor(max_workers=workers, initializer=_share_cores, initargs=(workers,)) as pool:
             futures = {str(job.run_dir): pool.submit(target, job) for job in jobs}
             return {name: f.result() for name, f in futures.items()}
     ray = connect(address)

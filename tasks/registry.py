@@ -130,7 +130,10 @@ def get_task(name: str) -> Task:
 
 def load_checkpoint(path: Path, expect_task: str | None = None) -> checkpoint.Checkpoint:
     """`checkpoint.load`, then its stored observation and action sizes checked against the task its metadata
-    names (an edited header would otherwise fail only inside a rollout, as a broadcasting error)."""
+    names (an edited header would otherwise fail only inside a rollout, as a broadcasting error); torch's
+    threads are then chosen for its network (slfm_cli.core.threads: one for a small one)."""
+    from slfm_cli.core.threads import use_threads
+
     ck = checkpoint.load(path, expect_task=expect_task)
     try:
         task = get_task(ck.cfg.task).configure(ck.cfg)
@@ -144,4 +147,5 @@ def load_checkpoint(path: Path, expect_task: str | None = None) -> checkpoint.Ch
                 f"checkpoint {checkpoint.model_path(path)} does not fit the task its metadata names: {key} is "
                 f"{ck.meta[key]}, but task '{ck.cfg.task}' has {frames * size} ({key.split('_')[0]} size {size} x "
                 f"{name} {frames})")
+    use_threads(ck.cfg.train.threads, ck.policy)
     return ck

@@ -18,6 +18,7 @@ from .data import Dataset, Normalizer
 from .method_contract import TrainDraws
 from .methods import build_policy
 from .tables import TableError, read_table
+from .threads import use_threads
 
 LOG_FILE = checkpoint.LOG_FILE
 
@@ -71,8 +72,6 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     if not np.isfinite(data.obs).all() or not np.isfinite(data.actions).all():
         raise TrainingError("training data contains NaN or infinite values")
     tc = cfg.train
-    if tc.threads:
-        torch.set_num_threads(tc.threads)
     device = torch.device(tc.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise TrainingError("--device cuda requested but no CUDA device is available")
@@ -82,6 +81,7 @@ def train(cfg: RunConfig, data: Dataset, out_dir: Path, resume: bool = False, pr
     act = torch.from_numpy(act_norm.encode(data.actions)).float().to(device)
     labels = torch.from_numpy(data.labels).to(device) if data.labels is not None else None
     policy = build_policy(cfg, obs.shape[1], act.shape[1])  # weights from the run seed (never the global generator)
+    use_threads(tc.threads, policy)
     policy.fit_source(act, cfg.seed)
     policy.to(device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
