@@ -445,3 +445,12 @@ def test_the_column_best_claim_reads_every_method_at_one_recipe():
     # the pairwise claim reads its two methods at each recipe both have
     pair = score(tables, [claim("pusht_coverage_difference", 0.013, method="slfm", other="fm")])
     assert sorted(pair.setting) == ["PushT, recipe `cpu, 1000 epochs`", "PushT, recipe `cpu, 200 epochs`"]
+
+
+def test_a_pipe_in_a_cell_is_escaped_so_the_row_keeps_its_six_columns():
+    from slfm_cli.report.scorecard import _table
+
+    rows = pd.DataFrame([{"claim": "x", "statement": "P(a | b) rises", "where": "w", "paper": None, "extends": None,
+                          "setting": "s | t", "ours": "0.5", "verdict": "reproduced"}])
+    line = _table(rows)[2]
+    assert line.replace("\\|", "").count("|") == 7 and "P(a \\| b)" in line

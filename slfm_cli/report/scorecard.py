@@ -876,7 +876,8 @@ def _table(rows: pd.DataFrame) -> list[str]:
     lines = ["| Claim | Where | Paper | Setting | Ours | Verdict |", "|---|---|---|---|---|---|"]
     for r in rows.itertuples():
         paper = "—" if r.paper is None or (isinstance(r.paper, float) and math.isnan(r.paper)) else f"{r.paper:.3f}"
-        lines.append(f"| {r.statement} | {r.where} | {paper} | {r.setting} | {r.ours} | {r.verdict} |")
+        cells = (r.statement, r.where, paper, r.setting, r.ours, r.verdict)
+        lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in cells) + " |")  # a '|' ends a cell
     return lines
 
 
