@@ -3,7 +3,8 @@
 Episodes 0..n-1 run together on the task's simulator (or one at a time with batch=False: the same rows,
 since the streams are keyed per episode); the episodes table holds the run's identity, the evaluation's
 identity columns, the task's per-episode columns (tasks/*: success, steps, the outcome and its own
-metrics), the policy calls made and the handle of each call; the per-step table the task's columns of
+metrics), the policy calls made, the handle of each call and `far_actions`, the calls whose actions lie far
+outside the training actions (rollout.FAR_STD); the per-step table the task's columns of
 every observation frame after every env step.
 """
 
@@ -18,7 +19,7 @@ from slfm_cli.core.checkpoint import Checkpoint
 from slfm_cli.core.tables import BOOL, INT, STR, TableSchema
 from slfm_cli.core.task_contract import Evaluation, Task
 
-from .rollout import CallLog, Rollouts, StepLog
+from .rollout import CallLog, Rollouts, StepLog, far_calls
 
 
 def episodes_schema(task: Task) -> TableSchema:
@@ -62,6 +63,7 @@ def deploy(ck: Checkpoint, task: Task, evaluation: Evaluation, seed: int, n_epis
         "method": ck.cfg.method, "seed": ck.cfg.seed, "eval_seed": seed, **evaluation.columns, "episode": ids,
         **task.episode_columns(final, ids, evaluation), "n_calls": np.concatenate(n_calls),
         "handles": [np.asarray(handles.get(e, []), dtype=np.int16) for e in range(n_episodes)],
+        "far_actions": far_calls(ck, calls, n_episodes),
     })
     steps_df = _steps_frame(task, steps, ck, seed) if steps is not None else None
     total = time.perf_counter() - t_start

@@ -110,5 +110,6 @@ def replay(physics, sequences: Sequence[np.ndarray]) -> tuple[pd.DataFrame, pd.D
     steps = pd.concat(rows, ignore_index=True).sort_values(["episode", "step"], kind="stable")
     episodes = pd.DataFrame({"episode": np.arange(n), "setpoints": lengths, "steps": env.steps(),
                              "done": env.done(), "success": env.success(), "collision": env.collision(),
-                             "route": env.routes(), "backend": physics.name, "l3_radius": physics.l3_radius})
+                             "unstable": env.unstable(), "route": env.routes(), "backend": physics.name,
+                             "l3_radius": physics.l3_radius})
     return steps.reset_index(drop=True), episodes

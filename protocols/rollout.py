@@ -26,6 +26,10 @@ from slfm_cli.core.method_contract import sample_rows
 
 NOISE = "policy/source_noise"
 HANDLE = "policy/handle"
+# A policy call's action chunk is "far" when an entry lies more than FAR_STD training standard deviations from
+# the training mean (the checkpoint's action normaliser): the policy acts where no demonstration did
+# (docs/guarantees.md).
+FAR_STD = 10.0
 
 
 @dataclass
@@ -157,6 +161,15 @@ class CallLog:
         return pd.DataFrame({"episode": np.concatenate(self.episode), "call": np.concatenate(self.call),
                              "step": np.concatenate(self.step), "handle": np.concatenate(self.handle),
                              "entropy": np.concatenate(self.entropy), "x": pos[:, 0], "y": pos[:, 1]})
+
+
+def far_calls(ck: Checkpoint, log: CallLog, n_episodes: int) -> np.ndarray:
+    """(n_episodes,) the policy calls of each episode (ids 0..n_episodes-1) whose action chunk is far."""
+    if not log.action:
+        return np.zeros(n_episodes, dtype=np.int64)
+    z = ck.act_norm.encode(np.concatenate(log.action))
+    far = (np.abs(z) > FAR_STD).any(axis=1)
+    return np.bincount(np.concatenate(log.episode)[far], minlength=n_episodes).astype(np.int64)
 
 
 class Rollouts:

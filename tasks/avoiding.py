@@ -151,6 +151,7 @@ class AvoidingState:
     success: np.ndarray  # (n,) bool
     collision: np.ndarray  # (n,) bool
     route_digits: np.ndarray  # (n, 3) int64, UNREACHED where not latched, UNLABELLED on a split
+    unstable: np.ndarray  # (n,) bool, ended by a simulator instability (a failure, never a success)
 
     def __len__(self) -> int:
         return self.physics.shape[0]
@@ -181,7 +182,7 @@ class StepResult:
     done: np.ndarray  # (n,) episode over (success, collision or truncation)
     success: np.ndarray  # (n,)
     collision: np.ndarray  # (n,)
-    truncated: np.ndarray  # (n,) reached MAX_STEPS without success or collision
+    truncated: np.ndarray  # (n,) reached MAX_STEPS without success, collision or instability
     newly_done: np.ndarray  # (n,) ended at this step
     steps: np.ndarray  # (n,) control steps taken
 
@@ -210,6 +211,7 @@ class AvoidingEnv:
             success=np.zeros(n, dtype=bool),
             collision=np.zeros(n, dtype=bool),
             route_digits=np.full((n, 3), UNREACHED, dtype=np.int64),
+            unstable=np.zeros(n, dtype=bool),
         )
 
     def initial_state(self, episodes) -> AvoidingState:
@@ -249,6 +251,9 @@ class AvoidingEnv:
     def collision(self) -> np.ndarray:
         return self._state.collision.copy()
 
+    def unstable(self) -> np.ndarray:
+        return self._state.unstable.copy()
+
     def routes(self) -> list[str]:
         return [route_string(row) for row in self._state.route_digits]
 
@@ -276,7 +281,9 @@ class AvoidingEnv:
         """One env step toward absolute commanded positions (n, 2) (a replay's setpoints).
 
         Success (check TCP past the finish line) wins over a collision judged at the same
-        step; both are judged only while the episode runs, as in D3IL.
+        step; both are judged only while the episode runs, as in D3IL. A step the simulator found
+        unstable (MuJoCo reset it) ends the episode as a failure marked `unstable`, its state left
+        as before the step rather than the reset's.
         """
         setpoints = np.asarray(setpoints, dtype=np.float64)
         if setpoints.shape != (self.n_envs, 2):
@@ -293,23 +300,26 @@ class AvoidingEnv:
             raise DataError("non-finite setpoints (nan or inf) reached the environment: the policy's actions "
                             "are not finite")
         out = self.physics.step(s.physics[live], commanded)
-        s.physics[live] = out.states
+        bad = out.unstable
+        s.physics[live] = np.where(bad[:, None], s.physics[live], out.states)
         s.commanded[live] = commanded
-        s.observed[live] = out.obs_xy
+        s.observed[live] = np.where(bad[:, None], s.observed[live], out.obs_xy)
         s.steps[live] += 1
-        s.route_digits[live] = latch_route_digits(s.route_digits[live], out.after_xy)
-        reached = out.check_xy[:, 1] > SUCCESS_Y
+        s.route_digits[live] = np.where(bad[:, None], s.route_digits[live],
+                                        latch_route_digits(s.route_digits[live], out.after_xy))
+        reached = (out.check_xy[:, 1] > SUCCESS_Y) & ~bad
         s.success[live] = reached
-        s.collision[live] = out.contact & ~reached
+        s.collision[live] = out.contact & ~reached & ~bad
+        s.unstable[live] = bad
         newly_done = np.zeros(self.n_envs, dtype=bool)
-        newly_done[live] = reached | out.contact | (s.steps[live] >= MAX_STEPS)
+        newly_done[live] = reached | out.contact | bad | (s.steps[live] >= MAX_STEPS)
         s.done |= newly_done
         return StepResult(
             obs=self.observation(),
             done=s.done.copy(),
             success=s.success.copy(),
             collision=s.collision.copy(),
-            truncated=s.done & ~s.success & ~s.collision,
+            truncated=s.done & ~s.success & ~s.collision & ~s.unstable,
             newly_done=newly_done,
             steps=s.steps.copy(),
         )

@@ -35,7 +35,7 @@ from mujoco import batch as mj_batch
 
 from slfm_cli.core.data import DataError
 from slfm_cli.core.files import FileRefused, read_regular_file
-from tasks.avoiding_scene import BackendStep, obstacle_table
+from tasks.avoiding_scene import BackendStep, obstacle_table, reset_by_mujoco, warnings_held
 from tasks.d3il_ik import joint_targets
 
 # Model files below the data root's d3il/models/ and the SHA-256 of D3IL's released bytes
@@ -231,7 +231,8 @@ class D3ILPhysics:
         check_xy = states[:, lay.tcp][:, :2].copy()
         contact = states[:, lay.contact] > 0
         if n == 0:
-            return BackendStep(states.copy(), check_xy, contact, check_xy.copy(), check_xy.copy())
+            return BackendStep(states.copy(), check_xy, contact, check_xy.copy(), check_xy.copy(),
+                               np.zeros(0, dtype=bool))
         target = self.setpoints(np.asarray(commanded, dtype=np.float64))
         quat = np.broadcast_to(SETPOINT_QUAT / np.linalg.norm(SETPOINT_QUAT), (n, 4))
         t0 = time.perf_counter()
@@ -242,11 +243,12 @@ class D3ILPhysics:
         batch.state[:n] = states[:, : lay.n_mj]
         qpos, qvel, ctrl = self._bound["qpos"], self._bound["qvel"], self._bound["ctrl"]
         bias = states[:, lay.bias]
-        for j in range(CONTROL_SUBSTEPS):
-            ctrl[:n, :7] = KP * (q_des[j] - qpos[:n, :7]) + KD * (qd_des[j] - qvel[:n, :7]) + bias
-            ctrl[:n, 7:9] = gripper_control(qpos[:n, 7:9], qvel[:n, 7:9], GRIPPER_WIDTH)
-            batch.step(ids)
-            bias = self._bound["qfrc_bias"][:n, :7]
+        with warnings_held():
+            for j in range(CONTROL_SUBSTEPS):
+                ctrl[:n, :7] = KP * (q_des[j] - qpos[:n, :7]) + KD * (qd_des[j] - qvel[:n, :7]) + bias
+                ctrl[:n, 7:9] = gripper_control(qpos[:n, 7:9], qvel[:n, 7:9], GRIPPER_WIDTH)
+                batch.step(ids)
+                bias = self._bound["qfrc_bias"][:n, :7]
         self.ik_s += t1 - t0
         self.mujoco_s += time.perf_counter() - t1
         new = np.empty_like(states)
@@ -256,4 +258,5 @@ class D3ILPhysics:
         new[:, lay.bias] = bias
         new[:, lay.contact] = (self._bound["sensordata"][:n][:, self._contact_cols] > 0).any(axis=1)
         after_xy = new[:, lay.tcp][:, :2].copy()
-        return BackendStep(new, check_xy, contact, after_xy, self.observed_xy(states))
+        unstable = reset_by_mujoco(states, new, CONTROL_SUBSTEPS, TIMESTEP)
+        return BackendStep(new, check_xy, contact, after_xy, self.observed_xy(states), unstable)

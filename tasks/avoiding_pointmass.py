@@ -27,7 +27,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from tasks.avoiding_scene import BackendStep, obstacle_table
+from tasks.avoiding_scene import BackendStep, obstacle_table, reset_by_mujoco, warnings_held
 
 ROD_RADIUS = 0.01
 START = np.array([0.52493, -0.27974])  # D3IL's reset TCP, rounded
@@ -114,18 +114,20 @@ class PointMassPhysics:
         n = states.shape[0]
         if n == 0:
             empty = np.zeros((0, 2))
-            return BackendStep(states.copy(), empty, np.zeros(0, dtype=bool), empty, empty)
-        mj_states, sensordata = self._pool.rollout(
-            self.model,
-            self._datas,
-            np.ascontiguousarray(states[:, : self.n_mj_state]),
-            np.ascontiguousarray(commanded, dtype=np.float64).reshape(n, 1, 2),
-            nstep=CONTROL_SUBSTEPS,
-            initial_warmstart=np.ascontiguousarray(states[:, self.n_mj_state :]),
-        )
+            return BackendStep(states.copy(), empty, np.zeros(0, dtype=bool), empty, empty, np.zeros(0, dtype=bool))
+        with warnings_held():
+            mj_states, sensordata = self._pool.rollout(
+                self.model,
+                self._datas,
+                np.ascontiguousarray(states[:, : self.n_mj_state]),
+                np.ascontiguousarray(commanded, dtype=np.float64).reshape(n, 1, 2),
+                nstep=CONTROL_SUBSTEPS,
+                initial_warmstart=np.ascontiguousarray(states[:, self.n_mj_state :]),
+            )
         new = np.empty_like(states)
         new[:, : self.n_mj_state] = mj_states[:, -1]
         new[:, self.n_mj_state :] = sensordata[:, -1, self._acceleration][:, :2]
         contact = (sensordata[:, :, self._contact][..., 0] > 0).any(axis=1)
         after = self.positions(new).copy()
-        return BackendStep(new, after, contact, after, after.copy())
+        unstable = reset_by_mujoco(states, new, CONTROL_SUBSTEPS, TIMESTEP)
+        return BackendStep(new, after, contact, after, after.copy(), unstable)

@@ -7,8 +7,10 @@ float64 expressions as D3IL computes them).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 MID, OFF, Y0, DY = 0.5, 0.075, -0.1, 0.18
@@ -35,3 +37,23 @@ class BackendStep:
     contact: np.ndarray  # (n,) rod-obstacle contact that collision is judged on at this step
     after_xy: np.ndarray  # (n, 2) TCP after the step (route labels)
     obs_xy: np.ndarray  # (n, 2) the TCP the policy observes after this step
+    unstable: np.ndarray  # (n,) MuJoCo found the simulation unstable during the step and reset it
+
+
+@contextlib.contextmanager
+def warnings_held():
+    """MuJoCo's warnings kept from stdout and from MUJOCO_LOG.TXT in the working folder: an unstable step is
+    recorded in the tables instead (`reset_by_mujoco`)."""
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(lambda message: None)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def reset_by_mujoco(before: np.ndarray, after: np.ndarray, substeps: int, timestep: float) -> np.ndarray:
+    """(n,) the rows MuJoCo reset during a step of `substeps`: on a bad state (mjWARN_BADQPOS, BADQVEL,
+    BADQACC) mj_step resets the data, time included, so the simulated time (a state row's first entry) fell
+    short of what the step advances. Read from time, as `mujoco.rollout` clears the warning counters."""
+    return after[:, 0] < before[:, 0] + (substeps - 0.5) * timestep

@@ -173,7 +173,7 @@ class AvoidingTask(Task):
 
     def episode_columns(self, state, episodes: np.ndarray, evaluation: Evaluation) -> dict[str, Any]:
         return {"success": state.success.copy(), "collision": state.collision.copy(), "steps": state.steps.copy(),
-                "route": self.outcomes(state)}
+                "route": self.outcomes(state), "unstable": state.unstable.copy()}
 
     def step_columns(self, frames: np.ndarray) -> dict[str, np.ndarray]:
         return {"des_x": frames[:, 0], "des_y": frames[:, 1], "x": frames[:, 2], "y": frames[:, 3]}

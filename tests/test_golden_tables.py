@@ -22,8 +22,14 @@ GOLDEN = Path(__file__).resolve().parent / "golden"
 sys.path.insert(0, str(GOLDEN))
 import record  # noqa: E402  (the recorder's runs and commands are the test's)
 
+ADDED = {"far_actions": 0, "unstable": False}  # columns added since the recording, and what its runs hold there
+
 
 def _compare(name: str, got: pd.DataFrame, want: pd.DataFrame) -> None:
+    added = [c for c in ADDED if c in got.columns and c not in want.columns]
+    for column in added:
+        assert (got[column] == ADDED[column]).all(), f"{name}: {column}"
+    got = got.drop(columns=added)
     assert list(got.columns) == list(want.columns), f"{name}: columns {list(got.columns)} != {list(want.columns)}"
     same_kind = json.loads((GOLDEN / "machine.json").read_text()) == machine()
     pd.testing.assert_frame_equal(got, want, check_exact=same_kind, rtol=1e-6, atol=0, obj=name)

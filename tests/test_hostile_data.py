@@ -263,3 +263,21 @@ def test_a_missing_model_file_is_still_reported_missing(models):
     with pytest.raises(ModelFilesError, match="D3IL model file missing: .*handv.stl"):
         read_model_files(models)
     assert read_model_files(MODELS).keys() == MODEL_FILES.keys()
+
+
+def test_a_setpoint_that_makes_the_simulator_unstable_is_a_failure_marked_unstable(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # where MuJoCo would write MUJOCO_LOG.TXT
+    des_x = np.full(60, 0.525)
+    des_x[20:23] = 1e9  # episode 1, steps 0-2
+    out = tmp_path / "out"
+    result = runner.invoke(app, ["replay", "--setpoints", str(_setpoints(tmp_path, des_x=des_x)), "--backend",
+                                 "pointmass", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    episodes = pd.read_parquet(next(out.glob("replay_episodes-*.parquet")))
+    steps = pd.read_parquet(next(out.glob("replay_steps-*.parquet")))
+    assert episodes.unstable.tolist() == [False, True, False]
+    bad = episodes.iloc[1]
+    assert bad.done and not bad.success and not bad.collision and bad.steps == 1
+    ended = steps[steps.episode == 1]
+    assert len(ended) == 1 and abs(ended.obs_x.iloc[0] - 0.52) < 0.01  # its last position, not a reset (0, 0)
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and "unstable" not in result.output

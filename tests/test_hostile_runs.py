@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 import safetensors.torch
 from cli_errors import single_error
+from plugins import write_distribution
 from typer.testing import CliRunner
 
 import protocols.intervene as iv_mod
@@ -273,3 +274,52 @@ def test_resume_with_fewer_epochs_is_refused_and_with_as_many_says_nothing_was_t
     assert same.exit_code == 0 and "nothing trained" in same.stdout and "already holds all 2 epochs" in same.stdout
     assert {p.name: p.read_bytes() for p in run_a.iterdir()} == before
     assert checkpoint.load(run_a).epoch == 2
+
+
+# --- a policy's outputs out of range: handles refused, far actions counted and flagged -----------
+
+PLUGIN_HEAD = "from slfm_cli.core.policy import FMPolicy, SLFMPolicy\n\n\n"
+
+
+def register_plugin(tmp_path, monkeypatch, package: str, body: str) -> None:
+    module = package.replace("-", "_")
+    (tmp_path / f"{module}.py").write_text(PLUGIN_HEAD + body)
+    write_distribution(tmp_path, package, {"bad": f"{module}:Bad"})
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+
+def test_a_method_returning_handles_out_of_range_is_refused_naming_it(tmp_path, monkeypatch):
+    register_plugin(tmp_path, monkeypatch, "slfm-handles-99", (
+        "class Bad(SLFMPolicy):\n    label = 'Bad'\n\n"
+        "    def sample(self, obs, handle_u, eps, handle=None, return_path=False):\n"
+        "        out = super().sample(obs, handle_u, eps, handle, return_path)\n"
+        "        out.handle = out.handle + 99\n        return out\n"))
+    result = cli_train(tmp_path / "run", "--method", "bad", "--epochs", 1)
+    single_error(result, "package 'slfm-handles-99'", "returns handles outside [0, 2)", "got 99 to 100")
+    assert not (tmp_path / "run" / checkpoint.MODEL_FILE).exists()
+
+
+def test_actions_far_outside_the_training_actions_are_counted_per_episode_and_flagged(av_ck, tmp_path,
+                                                                                      monkeypatch):
+    register_plugin(tmp_path, monkeypatch, "slfm-far-actions", (
+        "class Bad(FMPolicy):\n    label = 'Bad'\n\n"
+        "    def sample(self, obs, handle_u, eps, handle=None, return_path=False):\n"
+        "        out = super().sample(obs, handle_u, eps, handle, return_path)\n"
+        "        out.action = out.action + 1e5\n        return out\n"))
+    cfg = build("avoiding", "bad", 0, AvoidingTask().defaults(), overrides=AV_TINY)
+    far_ck = tmp_path / "far"
+    checkpoint.save(far_ck, build_policy(cfg, 12, 8), cfg, Normalizer(np.zeros(12), np.ones(12)),
+                    Normalizer(np.zeros(8), np.full(8, 0.01)), epoch=1)
+    for ck, out in ((av_ck, tmp_path / "ok"), (far_ck, tmp_path / "bad")):
+        assert av_deploy(ck, out, 3).exit_code == 0
+    ok = pd.read_parquet(tmp_path / "ok" / "avoiding_episodes-slfm-s0.parquet")
+    bad = pd.read_parquet(tmp_path / "bad" / "avoiding_episodes-bad-s0.parquet")
+    assert (ok.far_actions == 0).all()
+    assert (bad.far_actions == bad.n_calls).all() and (bad.n_calls > 0).all()
+    for folder in ("ok", "bad"):
+        assert runner.invoke(app, ["report", str(tmp_path / folder), "--out", str(tmp_path / f"r-{folder}")]
+                             ).exit_code == 0
+    assert "Episodes to check" not in (tmp_path / "r-ok" / "report.md").read_text()
+    flagged = [line for line in (tmp_path / "r-bad" / "report.md").read_text().splitlines()
+               if "Episodes to check" in line]
+    assert len(flagged) == 1 and "avoiding_episodes-bad-s0.parquet` (3 with far actions, 0 unstable)" in flagged[0]

@@ -302,7 +302,7 @@ def _as_tensor(x) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x)).float()
 
 
-def _check_sample(out, rows: int, act_dim: int, what: str) -> list[torch.Tensor]:
+def _check_sample(out, rows: int, act_dim: int, n_handles: int, what: str) -> list[torch.Tensor]:
     action, handle = getattr(out, "action", None), getattr(out, "handle", None)
     if not isinstance(action, torch.Tensor) or tuple(action.shape) != (rows, act_dim):
         raise _Refused(f"returns actions of shape {tuple(getattr(action, 'shape', ()))} from {what} of {rows} rows "
@@ -312,6 +312,9 @@ def _check_sample(out, rows: int, act_dim: int, what: str) -> list[torch.Tensor]
                        f"(expected ({rows},))")
     if not bool(torch.isfinite(action).all()):
         raise _Refused(f"returns non-finite actions (NaN or inf) from {what} of {rows} rows")
+    if rows and (int(handle.min()) < 0 or int(handle.max()) >= n_handles):
+        raise _Refused(f"returns handles outside [0, {n_handles}) (K = {n_handles}; got {int(handle.min())} to "
+                       f"{int(handle.max())}) from {what} of {rows} rows")
     return [action, handle]
 
 
@@ -350,7 +353,7 @@ def _probe_run(entry: MethodEntry, cls: type[Method], global_seed: int) -> list[
         forced = torch.as_tensor(rows % max(k, 1), dtype=torch.long) if call % 2 else None
         what = "a forced sample" if forced is not None else "a free sample"
         outputs += [x.detach().clone() for x in _check_sample(policy.sample(obs, u, eps, handle=forced), PROBE_ROWS,
-                                                              d_a, what)]
+                                                              d_a, k, what)]
     if not _same_states(before, _global_states()):
         raise _Refused("draws random numbers of its own (its fit_source, loss or sample changed the global random "
                        "state): every draw must come from the caller's arguments (see slfm_cli.core.method_contract)")
@@ -427,7 +430,7 @@ def _guarded(entry: MethodEntry, cls: type[Method]) -> type[Method]:
             what = f"sample on a batch of {rows} rows"
             out = checked(what, lambda: super(Guarded, self).sample(obs, handle_u, eps, handle, return_path))
             try:
-                _check_sample(out, rows, self.act_dim, "a sample")
+                _check_sample(out, rows, self.act_dim, self.n_handles, "a sample")
             except _Refused as exc:
                 refuse(what, str(exc))
             return out

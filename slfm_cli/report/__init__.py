@@ -7,14 +7,17 @@ task without sections of its own), the shared helpers in `common`, the reading o
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
 import pandas as pd
 
+from protocols.rollout import FAR_STD
+
 from .common import write_text
 from .control import control_section
-from .loading import collect
+from .loading import collect, collect_inputs
 from .provenance import provenance_section
 from .scorecard import scorecard_section
 from .videos import videos_section
@@ -122,14 +125,26 @@ def task_report(task, tables: dict, out: Path) -> tuple[list[str], dict]:
     return task_sections(task, tables, out)
 
 
+def flagged_line(flagged: list, out: Path) -> str:
+    """The tables holding episodes whose numbers the report should not be trusted on unseen."""
+    if not flagged:
+        return ""
+    named = "; ".join(f"`{Path(os.path.relpath(path.resolve(), out.resolve())).as_posix()}` ({far} with far "
+                      f"actions, {unstable} unstable)" for path, far, unstable in flagged)
+    return (f"**Episodes to check:** {named}. Far actions: policy calls with an action more than "
+            f"{FAR_STD:g} training standard deviations from the training mean; unstable: the simulator found a "
+            "step unstable, and the episode counts as a failure (docs/guarantees.md).")
+
+
 def build_report(dirs: list[Path], out: Path) -> str:
     """Every task's own sections (Task.report, in the registry's order), route control of every task, the
     scorecard, the videos and the provenance of pooled rows; written to out/report.md."""
     from tasks.registry import get_task, task_names
 
-    tables = collect(dirs)
+    inputs = collect_inputs(dirs)
+    tables = inputs.tables
     present = [name for name in task_names() if any(kind.rpartition("_")[0] == name for kind in tables)]
-    sections = ["# slfm report"]
+    sections = ["# slfm report", flagged_line(inputs.flagged, out)]
     derived: dict = {}  # tables computed by a task's sections that the scorecard reads too
     for name in present:
         own, found = task_report(get_task(name), tables, out)

@@ -91,7 +91,27 @@ class _Table:
     keys: pd.DataFrame  # ROW_KEYS (plus labels) of every row; eval_seed from the metadata where no column
 
 
+@dataclass
+class Inputs:
+    """What `collect_inputs` read: the tables by kind, and what the report must say about its files."""
+
+    tables: dict[str, pd.DataFrame]
+    flagged: list[tuple[Path, int, int]]  # (table, episodes with far actions, unstable episodes)
+
+
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
+    """All slfm tables under `dirs`, concatenated by kind (`collect_inputs`)."""
+    return collect_inputs(dirs).tables
+
+
+def _flags(df: pd.DataFrame) -> tuple[int, int]:
+    """(episodes with far actions, unstable episodes) of a table: 0 for tables made before those columns."""
+    far = int((pd.to_numeric(df["far_actions"], errors="coerce") > 0).sum()) if "far_actions" in df else 0
+    unstable = int((df["unstable"] == True).sum()) if "unstable" in df else 0  # noqa: E712 (a column, not a bool)
+    return far, unstable
+
+
+def collect_inputs(dirs: list[Path]) -> Inputs:
     """All slfm tables under `dirs`, concatenated by kind.
 
     Training logs and readable Parquet files that are neither named nor stamped as slfm tables are
@@ -102,6 +122,7 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
     silently covers fewer or more runs than the folders hold. A folder named twice is read once.
     """
     found: dict[str, list[_Table]] = {}
+    flagged: list[tuple[Path, int, int]] = []
     seen: set[Path] = set()
     for d in dirs:
         if not d.exists():
@@ -120,6 +141,8 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
             except pa.ArrowException as exc:
                 raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
             _check_columns(path, kind, df)
+            if any(_flags(df)):
+                flagged.append((path, *_flags(df)))
             task_name = kind.rpartition("_")[0]
             if task_name == "avoiding":
                 df = _label_avoiding_rows(df, meta, path)
@@ -143,7 +166,7 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
         _check_one_setting_per_row(kind, tables)
         if kind in STEPS_OF:
             _check_same_deployment(tables, found.get(STEPS_OF[kind], []))
-    return {k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}
+    return Inputs({k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}, flagged)
 
 
 def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
