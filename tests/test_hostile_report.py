@@ -2,17 +2,20 @@
 tables that lost their slfm metadata, wrong dtypes, per-step tables of another deployment, and
 tables of one report row trained with different settings."""
 
+import json
 import os
 import shutil
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from cli_errors import single_error
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
-from slfm_cli.core.tables import read_table, write_table
+from slfm_cli.core.tables import ROWS_DIGEST, read_table, write_table
 
 runner = CliRunner()
 CONFIG = {"task": "avoiding", "method": "fm", "seed": 0, "data": {"execute_steps": 4},
@@ -209,3 +212,43 @@ def test_tables_of_one_row_with_other_settings_are_refused(tmp_path):
     deployment(d, 1, config={**CONFIG, "seed": 1, "data": {"execute_steps": 4, "n_demos": 12}})
     single_error(report(d), "avoiding_episodes-fm-s0.parquet", "avoiding_episodes-fm-s1.parquet",
                  "data.n_demos", "different settings")
+
+
+# --- the rows a table was written with, checked on read; what the report did not read, named ---------
+
+def _edit_rows(path, edit):
+    table = pq.read_table(path)
+    df = edit(table.to_pandas())
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(table.schema.metadata),
+                   path)  # the slfm metadata kept, digest included
+
+
+def test_rows_edited_after_writing_are_refused(results):
+    path = results / "avoiding_episodes-fm-s0.parquet"
+    _edit_rows(path, lambda df: df.assign(success=True))
+    single_error(report(results), str(path), "rows do not match their recorded digest (edited?)")
+
+
+def test_a_table_without_a_recorded_digest_is_read_as_before(results):
+    path = results / "avoiding_episodes-fm-s0.parquet"
+    df, meta = read_table(path)
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    older = {k: v for k, v in meta.items() if k != ROWS_DIGEST}  # as tables written before digests
+    pq.write_table(table.replace_schema_metadata({b"slfm": json.dumps(older).encode()}), path)
+    result = report(results)
+    assert result.exit_code == 0, result.output
+    assert "| FM | 2 x 16 | 0.125 ± 0.000 |" in result.output
+
+
+def test_the_report_names_the_parquet_files_it_did_not_read(results):
+    sub = results / "seed2"
+    deployment(sub, 2)
+    pd.DataFrame({"a": [1]}).to_parquet(results / "notes.parquet")
+    (results / ".intervene-t").mkdir()  # slfm's own hidden folders (parts, pending writes) are not listed
+    shutil.copy(results / "avoiding_episodes-fm-s0.parquet", results / ".intervene-t" / "part-0000.parquet")
+    assert report(results).exit_code == 0
+    lines = [line for line in (results / "report.md").read_text().splitlines() if line.startswith("**Not read:**")]
+    assert lines == ["**Not read:** `notes.parquet` (not an slfm table); `seed2/` (a subfolder holding 2 Parquet "
+                     "files; name it to report it)."]
+    assert report(results, sub, out=results).exit_code == 0
+    assert "`seed2/`" not in (results / "report.md").read_text()

@@ -323,3 +323,16 @@ def test_actions_far_outside_the_training_actions_are_counted_per_episode_and_fl
     flagged = [line for line in (tmp_path / "r-bad" / "report.md").read_text().splitlines()
                if "Episodes to check" in line]
     assert len(flagged) == 1 and "avoiding_episodes-bad-s0.parquet` (3 with far actions, 0 unstable)" in flagged[0]
+
+
+def test_a_deployments_tables_record_their_rows_and_checkpoint_digests(av_ck, tmp_path):
+    import hashlib
+
+    from slfm_cli.core.tables import ROWS_DIGEST, rows_digest
+
+    assert av_deploy(av_ck, tmp_path, 2).exit_code == 0
+    model = hashlib.sha256((av_ck / checkpoint.MODEL_FILE).read_bytes()).hexdigest()
+    for path in tmp_path.glob("*.parquet"):
+        meta = read_table(path, check_rows=True)[1]
+        assert meta["checkpoint_sha256"] == model
+        assert meta[ROWS_DIGEST] == rows_digest(pq.read_table(path))

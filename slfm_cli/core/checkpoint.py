@@ -85,8 +85,9 @@ def add_training_machine(machines: list[dict], first_epoch: int, last_epoch: int
 
 
 def training_provenance(ck: Checkpoint) -> dict:
-    """What a table made from a checkpoint records of its training (beside its own `machine`, the deploying one)."""
-    return {"training_machines": training_machines(ck)}
+    """What a table made from a checkpoint records of its training (beside its own `machine`, the deploying one):
+    the machines it was trained on and the SHA-256 of its model file."""
+    return {"training_machines": training_machines(ck), "checkpoint_sha256": ck.sha256}
 
 
 @dataclass
@@ -97,6 +98,7 @@ class Checkpoint:
     act_norm: Normalizer
     epoch: int
     meta: dict
+    sha256: str | None = None  # of the model file it was loaded from
 
 
 def _norm_to_json(n: Normalizer) -> dict:
@@ -405,7 +407,8 @@ def load(path: Path, expect_task: str | None = None) -> Checkpoint:
         raise CheckpointError(f"checkpoint {file} does not match its config: {_first_line(exc)}") from None
     policy.eval()
     return Checkpoint(cfg=cfg, policy=policy, obs_norm=_norm_from_json(meta["obs_norm"]),
-                      act_norm=_norm_from_json(meta["act_norm"]), epoch=int(meta["epoch"]), meta=meta)
+                      act_norm=_norm_from_json(meta["act_norm"]), epoch=int(meta["epoch"]), meta=meta,
+                      sha256=hashlib.sha256(file.read_bytes()).hexdigest())
 
 
 def load_train_state(out_dir: Path) -> dict | None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
@@ -15,6 +16,7 @@ import pyarrow.parquet as pq
 from .provenance import stamp
 
 META_KEY = b"slfm"
+ROWS_DIGEST = "rows_ipc_sha256"
 
 # A table kind's schema, declared beside the code that writes it and read by `slfm report`: the columns the
 # report reads and the dtype each must have (checked, never cast; no missing values unless ANY or FLOAT_NA),
@@ -42,11 +44,38 @@ def atomic_path(path: Path):
     return Path(tmp)
 
 
+def rows_digest(table: pa.Table) -> str:
+    """SHA-256 of a table's rows: the Arrow IPC stream of its columns, schema metadata left out (it holds the
+    digest), chunks combined (Parquet reads back one chunk per row group), list items named as Arrow names them
+    (Parquet renames them) and the values under nulls zeroed (what lies there is not a row's, and Parquet does
+    not keep it), the null mask hashed beside them."""
+    import pyarrow.compute as pc
+
+    names, columns = [], []
+    for name, column in zip(table.column_names, table.columns, strict=True):
+        column = column.combine_chunks()
+        if pa.types.is_list(column.type):
+            column = column.cast(pa.list_(column.type.value_type))
+        if column.null_count and (pa.types.is_integer(column.type) or pa.types.is_floating(column.type)):
+            names.append(f"{name}\0valid")
+            columns.append(pc.is_valid(column))
+            column = pc.fill_null(column, pa.scalar(0, column.type))
+        names.append(name)
+        columns.append(column)
+    canonical = pa.table(columns, names=names)
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, canonical.schema) as writer:
+        writer.write_table(canonical)
+    return hashlib.sha256(sink.getvalue()).hexdigest()
+
+
 def write_table(df: pd.DataFrame, path: Path, kind: str, config: dict | None = None,
                 extra: dict | None = None) -> Path:
-    """Write `df` to `path` (zstd Parquet), carrying kind, config, commit and versions, and for a run's table
-    the method's package, version and source digest (`methods.method_source`: what `slfm sweep` compares)."""
-    meta = {"kind": kind, "config": config, **stamp(), **(extra or {})}
+    """Write `df` to `path` (zstd Parquet), carrying kind, config, commit and versions, the digest of its rows
+    (`rows_digest`, checked by `slfm report`), and for a run's table the method's package, version and source
+    digest (`methods.method_source`: what `slfm sweep` compares)."""
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    meta = {"kind": kind, "config": config, **stamp(), **(extra or {}), ROWS_DIGEST: rows_digest(table)}
     if isinstance(config, dict) and isinstance(config.get("method"), str):
         from .config import ConfigError
         from .methods import method_source
@@ -55,7 +84,6 @@ def write_table(df: pd.DataFrame, path: Path, kind: str, config: dict | None = N
             meta["method_source"] = method_source(config["method"])
         except ConfigError:  # a method no longer registered (a table rewritten from an old run's config)
             meta["method_source"] = None
-    table = pa.Table.from_pandas(df, preserve_index=False)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            META_KEY: json.dumps(meta, sort_keys=True).encode()})
     tmp = atomic_path(path)
@@ -118,7 +146,9 @@ def recover_tables(out_dir: Path, unit: str, names: list[str]) -> None:
             Path(tmp).unlink(missing_ok=True)
 
 
-def read_table(path: Path) -> tuple[pd.DataFrame, dict]:
+def read_table(path: Path, check_rows: bool = False) -> tuple[pd.DataFrame, dict]:
+    """A table's rows and slfm metadata; with check_rows, rows that differ from the digest recorded when the
+    table was written are a TableError (a table written before digests were recorded has none to check)."""
     try:
         table = pq.read_table(path)
     except (OSError, pa.ArrowInvalid) as exc:
@@ -126,7 +156,10 @@ def read_table(path: Path) -> tuple[pd.DataFrame, dict]:
     raw = (table.schema.metadata or {}).get(META_KEY)
     if raw is None:
         raise TableError(f"{path} is not an slfm result table (no slfm metadata)")
-    return table.to_pandas(), json.loads(raw)
+    meta = json.loads(raw)
+    if check_rows and isinstance(meta, dict) and ROWS_DIGEST in meta and meta[ROWS_DIGEST] != rows_digest(table):
+        raise TableError(f"{path}: rows do not match their recorded digest (edited?)")
+    return table.to_pandas(), meta
 
 
 def read_table_meta(path: Path) -> dict:

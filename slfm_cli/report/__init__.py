@@ -125,12 +125,29 @@ def task_report(task, tables: dict, out: Path) -> tuple[list[str], dict]:
     return task_sections(task, tables, out)
 
 
+MAX_NAMED = 20  # files a line names before it counts the rest
+
+
+def _shown(path: Path, out: Path) -> str:
+    shown = Path(os.path.relpath(path.absolute(), out.resolve())).as_posix()
+    return f"`{shown}/`" if path.is_dir() else f"`{shown}`"
+
+
+def unread_line(unread: list, out: Path) -> str:
+    """The Parquet files under the report's folders that it did not read (subfolders named as folders)."""
+    if not unread:
+        return ""
+    named = "; ".join(f"{_shown(path, out)} ({why})" for path, why in unread[:MAX_NAMED])
+    more = f"; and {len(unread) - MAX_NAMED} more" if len(unread) > MAX_NAMED else ""
+    return f"**Not read:** {named}{more}."
+
+
 def flagged_line(flagged: list, out: Path) -> str:
     """The tables holding episodes whose numbers the report should not be trusted on unseen."""
     if not flagged:
         return ""
-    named = "; ".join(f"`{Path(os.path.relpath(path.resolve(), out.resolve())).as_posix()}` ({far} with far "
-                      f"actions, {unstable} unstable)" for path, far, unstable in flagged)
+    named = "; ".join(f"{_shown(path, out)} ({far} with far actions, {unstable} unstable)"
+                      for path, far, unstable in flagged)
     return (f"**Episodes to check:** {named}. Far actions: policy calls with an action more than "
             f"{FAR_STD:g} training standard deviations from the training mean; unstable: the simulator found a "
             "step unstable, and the episode counts as a failure (docs/guarantees.md).")
@@ -144,7 +161,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
     inputs = collect_inputs(dirs)
     tables = inputs.tables
     present = [name for name in task_names() if any(kind.rpartition("_")[0] == name for kind in tables)]
-    sections = ["# slfm report", flagged_line(inputs.flagged, out)]
+    sections = ["# slfm report", flagged_line(inputs.flagged, out), unread_line(inputs.unread, out)]
     derived: dict = {}  # tables computed by a task's sections that the scorecard reads too
     for name in present:
         own, found = task_report(get_task(name), tables, out)

@@ -97,6 +97,7 @@ class Inputs:
 
     tables: dict[str, pd.DataFrame]
     flagged: list[tuple[Path, int, int]]  # (table, episodes with far actions, unstable episodes)
+    unread: list[tuple[Path, str]]  # Parquet files (or subfolders holding some) that were not read, and why
 
 
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
@@ -123,6 +124,7 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
     """
     found: dict[str, list[_Table]] = {}
     flagged: list[tuple[Path, int, int]] = []
+    unread: list[tuple[Path, str]] = []
     seen: set[Path] = set()
     for d in dirs:
         if not d.exists():
@@ -132,10 +134,12 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
         seen.add(d.resolve())
         for path in sorted(d.glob("*.parquet")):
             kind = _kind_or_fail(path)
+            if kind is None:
+                unread.append((path, "not an slfm table"))
             if kind is None or kind == "train_log":
                 continue
             try:
-                df, meta = read_table(path)
+                df, meta = read_table(path, check_rows=True)
             except TableError as exc:
                 raise TableError(f"report: {_first_line(exc)}") from None
             except pa.ArrowException as exc:
@@ -166,7 +170,25 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
         _check_one_setting_per_row(kind, tables)
         if kind in STEPS_OF:
             _check_same_deployment(tables, found.get(STEPS_OF[kind], []))
-    return Inputs({k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}, flagged)
+    below: dict[Path, int] = {}
+    for path in _in_subfolders(dirs, seen):
+        below[path.parent] = below.get(path.parent, 0) + 1
+    unread += [(folder, f"a subfolder holding {n} Parquet file{'s' * (n > 1)}; name it to report it")
+               for folder, n in below.items()]
+    return Inputs({k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}, flagged,
+                  unread)
+
+
+def _in_subfolders(dirs: list[Path], read: set[Path]) -> list[Path]:
+    """The Parquet files below the folders, in subfolders none of which was named itself (hidden ones, slfm's
+    pending writes and intervention parts, left out)."""
+    out = []
+    for d in dict.fromkeys(d.resolve() for d in dirs):
+        for path in sorted(d.rglob("*.parquet")):
+            parts = path.relative_to(d).parts[:-1]
+            if parts and not any(p.startswith(".") for p in parts) and path.parent.resolve() not in read:
+                out.append(path)
+    return out
 
 
 def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
