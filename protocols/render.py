@@ -19,6 +19,7 @@ intervention window is open, and the header says so.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -317,6 +318,31 @@ def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: p
     finally:
         close()
         sim.close()
+    return written
+
+
+def record_path(mp4: Path) -> Path:
+    """Where a video's record of its source tables lies: `NAME.json` beside `NAME.mp4`."""
+    return mp4.with_suffix(".json")
+
+
+def record_sources(written: list[dict[str, Path]], sources: list[Path]) -> list[dict[str, Path]]:
+    """Write beside each video the digests of the tables it was rendered from (atomically), so that a report
+    shows it only while those tables are the ones in its folders."""
+    import json
+
+    from slfm_cli.core.tables import atomic_path, table_digest
+
+    record = json.dumps({"rendered_from": {p.name: table_digest(p) for p in sources}}, sort_keys=True)
+    for files in written:
+        target = record_path(files["mp4"])
+        tmp = atomic_path(target)
+        try:
+            tmp.write_text(record)
+            os.replace(tmp, target)
+        finally:
+            tmp.unlink(missing_ok=True)
+        files["record"] = target
     return written
 
 

@@ -1020,7 +1020,7 @@ def render(
 
 def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out, opts, data, progress,
                   targets: str = "all"):
-    from protocols.render import check_table_checkpoint, parse_ids, render_branches, render_episodes
+    from protocols.render import check_table_checkpoint, parse_ids, record_sources, render_branches, render_episodes
     from slfm_cli.core.config import ConfigError
     from slfm_cli.core.tables import read_table, table_kind
     from tasks.registry import get_task
@@ -1037,7 +1037,8 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
     if (what in ("samples", "paths")) == t.simulated:
         raise ConfigError(f"{table} is not a table slfm renders (task '{t.name}' writes no {what} table)")
     choose_gl_backend()
-    out_dir = _output_dir(table.parent / "videos" if out is None else out, "--out", written=("*.mp4", "*.png"))
+    out_dir = _output_dir(table.parent / "videos" if out is None else out, "--out",
+                          written=("*.mp4", "*.png", "*.gif", "*.json"))
     stem = table.name.removesuffix(".parquet")
     if not stem.startswith(f"{kind}-") or stem == f"{kind}-":
         raise ConfigError(f"{table.name}: a {kind} table is named {kind}-TAG.parquet (as slfm wrote it), which names "
@@ -1050,7 +1051,7 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
         if not paths_path.is_file():
             raise ConfigError(f"{paths_path} not found: the video draws the deployment's paths table")
         paths_df, _ = read_table(paths_path)
-        return render_crossing(paths_df, out_dir, f"{t.name}-{tag}", opts, progress)
+        return record_sources(render_crossing(paths_df, out_dir, f"{t.name}-{tag}", opts, progress), [paths_path])
     if what in ("interventions", "control"):
         if checkpoint is None:
             raise ConfigError(f"rendering a {what} table needs --checkpoint (the run that made it)")
@@ -1066,9 +1067,11 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
                 from protocols.render import render_control
 
                 wanted = None if targets.strip() == "all" else [x.strip() for x in targets.split(",") if x.strip()]
-                return render_control(ck, t, evaluation, df, meta, wanted, out_dir, f"control-{tag}", opts, progress)
-            return render_branches(ck, t, evaluation, df, meta["intervene"], parse_ids(states, "--states"), rule,
-                                   out_dir, f"branches-{tag}", opts, progress)
+                return record_sources(render_control(ck, t, evaluation, df, meta, wanted, out_dir, f"control-{tag}",
+                                                     opts, progress), [table])
+            return record_sources(render_branches(ck, t, evaluation, df, meta["intervene"],
+                                                  parse_ids(states, "--states"), rule, out_dir, f"branches-{tag}",
+                                                  opts, progress), [table])
     steps_path = table.with_name(f"{t.name}_steps-{tag}.parquet")
     episodes_path = table.with_name(f"{t.name}_episodes-{tag}.parquet")
     if not steps_path.is_file():
@@ -1082,8 +1085,8 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
 
     cfg = from_dict(meta["config"])
     with t.evaluation(cfg, t.stored_evaluation(meta, episodes_df), data) as evaluation:
-        return render_episodes(t, evaluation, episodes_df, steps_df, execute, ids, out_dir, f"episode-{tag}", opts,
-                               progress)
+        return record_sources(render_episodes(t, evaluation, episodes_df, steps_df, execute, ids, out_dir,
+                                              f"episode-{tag}", opts, progress), [episodes_path, steps_path])
 
 
 def main() -> None:

@@ -252,3 +252,47 @@ def test_the_report_names_the_parquet_files_it_did_not_read(results):
                      "files; name it to report it)."]
     assert report(results, sub, out=results).exit_code == 0
     assert "`seed2/`" not in (results / "report.md").read_text()
+
+
+# --- videos: shown only while the tables they were rendered from are the folder's --------------------
+
+def _video(folder, name, sources):
+    """What `slfm render` leaves for one clip (stand-in bytes: the report only links them) and its record."""
+    from protocols.render import record_sources
+
+    videos = folder / "videos"
+    videos.mkdir(exist_ok=True)
+    files = {"mp4": videos / f"{name}.mp4", "poster": videos / f"{name}.png"}
+    for path in files.values():
+        path.write_bytes(b"frames")
+    record_sources([files], sources)
+
+
+def _videos_part(text):
+    return text.split("## Videos", 1)[1].split("\n## ", 1)[0] if "## Videos" in text else ""
+
+
+def test_videos_of_a_redeployed_table_are_not_shown_and_control_clips_are_labelled(results):
+    ep, st = results / "avoiding_episodes-fm-s0.parquet", results / "avoiding_steps-fm-s0.parquet"
+    _video(results, "episode-fm-s0-e1", [ep, st])
+    _video(results, "control-fm-s0-012", [results / "avoiding_interventions-fm-s0.parquet"])
+    assert not list((results / "videos").glob(".*"))  # records written atomically, no temporary left
+    assert report(results).exit_code == 0
+    shown = _videos_part((results / "report.md").read_text())
+    assert "**episode-fm-s0-e1** (free episode)" in shown and "**control-fm-s0-012** (route control)" in shown
+    deployment(results, 0, n=12)  # redeployed: the clip's episode table is another one now
+    assert report(results).exit_code == 0
+    shown = _videos_part((results / "report.md").read_text())
+    assert "**episode-fm-s0-e1**" not in shown and "**control-fm-s0-012**" in shown
+    assert "Not shown: 1 video(s) rendered from tables that are no longer the ones in these folders" in shown
+
+
+def test_a_video_without_a_record_is_shown_as_before_and_a_link_loop_is_named(results):
+    videos = results / "videos"
+    videos.mkdir()
+    (videos / "episode-fm-s1-e0.mp4").write_bytes(b"frames")  # rendered before records were written
+    os.symlink(videos / "loop.mp4", videos / "loop.mp4")
+    result = report(results)
+    assert result.exit_code == 0, result.output
+    shown = _videos_part((results / "report.md").read_text())
+    assert "**episode-fm-s1-e0** (free episode)" in shown and "Not shown: `loop.mp4` (not a regular file)" in shown

@@ -174,6 +174,17 @@ def read_table_meta(path: Path) -> dict:
     return meta
 
 
+def table_digest(path: Path) -> str:
+    """The digest of a table's rows: the one recorded when it was written, else computed (older tables)."""
+    recorded = read_table_meta(path).get(ROWS_DIGEST)
+    if isinstance(recorded, str):
+        return recorded
+    try:
+        return rows_digest(pq.read_table(path))
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise TableError(f"cannot read result table {path}: {exc}") from None
+
+
 def table_kind(path: Path) -> str | None:
     try:
         raw = (pq.read_schema(path).metadata or {}).get(META_KEY)

@@ -171,7 +171,7 @@ def build_report(dirs: list[Path], out: Path) -> str:
         if f"{name}_control" in tables:
             sections.append(control_section(tables[f"{name}_control"], out, get_task(name)))
     sections.append(scorecard_section({**tables, **derived}, out))
-    sections.append(videos_section(dirs, out))
+    sections.append(videos_section(dirs, out, inputs.paths))
     sections.append(provenance_section(tables))
     text = "\n\n".join(s for s in sections if s).strip() + "\n"
     write_text(out / "report.md", text)

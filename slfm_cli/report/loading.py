@@ -98,6 +98,7 @@ class Inputs:
     tables: dict[str, pd.DataFrame]
     flagged: list[tuple[Path, int, int]]  # (table, episodes with far actions, unstable episodes)
     unread: list[tuple[Path, str]]  # Parquet files (or subfolders holding some) that were not read, and why
+    paths: list[Path]  # the tables read
 
 
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
@@ -176,7 +177,7 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
     unread += [(folder, f"a subfolder holding {n} Parquet file{'s' * (n > 1)}; name it to report it")
                for folder, n in below.items()]
     return Inputs({k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}, flagged,
-                  unread)
+                  unread, [t.path for v in found.values() for t in v])
 
 
 def _in_subfolders(dirs: list[Path], read: set[Path]) -> list[Path]:
