@@ -306,6 +306,14 @@ def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: p
     if missing:
         raise ConfigError(f"state(s) {missing[:5]} are not in the table under rule {rule} (it has "
                           f"{len(known)} states)")
+    K = ck.cfg.model.n_handles
+    chosen = of_rule[of_rule.state_id.isin(state_ids)]
+    for column in ("handle_a", "handle_b"):
+        values = pd.to_numeric(chosen[column], errors="coerce")
+        bad = chosen[~values.between(-1, K - 1) | (values != values.round())]
+        if len(bad):
+            raise ConfigError(f"state {int(bad.state_id.iloc[0])}: {column} {bad[column].iloc[0]!r} is not a branch "
+                              f"of this checkpoint (-1 or a handle 0..{K - 1}); the table does not match it")
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)
     written = []
@@ -419,6 +427,20 @@ def control_track(ck: Checkpoint, task: Task, row, control_meta: dict, sim) -> T
                  f"stream {int(row.path_episode)}")
 
 
+def _check_schedule(ck: Checkpoint, row) -> None:
+    """A control row's schedule as this checkpoint can follow it: whole handles in [-1, K), one per slot."""
+    from .control import row_plans
+
+    K = ck.cfg.model.n_handles
+    try:
+        handles = row_plans(row).handles
+    except (ValueError, TypeError):
+        handles = None
+    if handles is None or ((handles < -1) | (handles >= K)).any():
+        raise ConfigError(f"target {row.target}: schedule {row.schedule!r} is not a schedule of this checkpoint's "
+                          f"handles (one digit 0..{K - 1} per slot); the table does not match it")
+
+
 def render_control(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd.DataFrame, meta: dict,
                    targets: list[str] | None, out_dir: Path, prefix: str, opts: VideoOptions,
                    progress: bool = True) -> list[dict[str, Path]]:
@@ -427,6 +449,11 @@ def render_control(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd
     if meta.get("ppo") is not None:
         raise ConfigError("a PPO selector's rollouts depend on its network, which the table does not store: "
                           "render the exhaustive or CEM tables")
+    if targets is not None and task.outcome_labels:
+        unknown = [x for x in targets if x not in task.outcome_labels]
+        if unknown:
+            raise ConfigError(f"--targets: {', '.join(unknown[:5])} is not a {task.outcome_name} of {task.name} "
+                              f"(e.g. {', '.join(task.outcome_labels[:3])})")
     reached = table[table.path_episode >= 0]
     chosen = reached if targets is None else reached[reached.target.isin(targets)]
     if targets is not None and len(chosen) < len(targets):
@@ -435,6 +462,8 @@ def render_control(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd
                           "to show)")
     if chosen.empty:
         raise ConfigError("no target was reached on a held-out stream: no rollout to show")
+    for row in chosen.itertuples():
+        _check_schedule(ck, row)
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)
     written = []

@@ -129,6 +129,13 @@ def _path_text(value):
     return value
 
 
+def _is_dir(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_dir()
+    except OSError:  # a symlink loop: not a folder in the way (the command that reads it names it)
+        return False
+
+
 def _output_dir(value, option: str, written: tuple[str, ...] = ("*.parquet",)) -> Path:
     """The output folder named by `option`, checked before any work: a usable name (UTF-8, components
     of at most 255 bytes), created when missing, tested for writability (a temporary file is made and
@@ -156,7 +163,7 @@ def _output_dir(value, option: str, written: tuple[str, ...] = ("*.parquet",)) -
     except OSError as exc:
         _fail(f"{option} {_shown(path)} is not writable ({exc.strerror or type(exc).__name__})")
     with os.scandir(path) as entries:
-        blocked = sorted(e.name for e in entries if e.is_dir() and any(fnmatch.fnmatch(e.name, p) for p in written))
+        blocked = sorted(e.name for e in entries if any(fnmatch.fnmatch(e.name, p) for p in written) and _is_dir(e))
     if blocked:
         _fail(f"{option} {_shown(path)} holds a folder named {_shown(blocked[0])} where a result file of that "
               "name is written; move it away")

@@ -296,3 +296,18 @@ def test_a_video_without_a_record_is_shown_as_before_and_a_link_loop_is_named(re
     assert result.exit_code == 0, result.output
     shown = _videos_part((results / "report.md").read_text())
     assert "**episode-fm-s1-e0** (free episode)" in shown and "Not shown: `loop.mp4` (not a regular file)" in shown
+
+
+# --- inputs that raised a traceback ----------------------------------------------------------------
+
+def test_episodes_tables_with_and_without_handles_are_one_error(results):
+    with_handles = episodes(2).assign(handles=[np.zeros(20, dtype=np.int16)] * 16)
+    write_table(with_handles, results / "avoiding_episodes-fm-s2.parquet", "avoiding_episodes", {**CONFIG, "seed": 2},
+                {"checkpoint": "runs/fm-s2", "eval_seed": 2, "backend": "pointmass", "l3_radius": 0.025})
+    single_error(report(results), "avoiding_episodes-fm-s0.parquet", "lacks the 'handles' column")
+
+
+def test_a_symlink_loop_of_tables_is_one_error_naming_it(results):
+    os.symlink(results / "b.parquet", results / "a.parquet")
+    os.symlink(results / "a.parquet", results / "b.parquet")
+    single_error(report(results), "a.parquet", "a symlink loop")

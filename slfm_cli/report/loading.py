@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -167,6 +169,7 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
     for kind, tables in found.items():
+        _check_same_columns(kind, tables, ("handles",))
         _check_unique(kind, tables)
         _check_one_setting_per_row(kind, tables)
         if kind in STEPS_OF:
@@ -190,6 +193,16 @@ def _in_subfolders(dirs: list[Path], read: set[Path]) -> list[Path]:
             if parts and not any(p.startswith(".") for p in parts) and path.parent.resolve() not in read:
                 out.append(path)
     return out
+
+
+def _check_same_columns(kind: str, tables: list[_Table], columns: tuple[str, ...]) -> None:
+    """Columns that some tables of a kind hold must be in all of them: pooled, the others' rows would read as
+    missing values (the handle/route MI reads `handles` of every row)."""
+    for column in columns:
+        lacking = [t.path for t in tables if column not in t.df.columns]
+        if lacking and len(lacking) < len(tables):
+            raise TableError(f"report: {lacking[0]} lacks the '{column}' column that other {kind} tables hold; "
+                             "redeploy it (or report it apart)")
 
 
 def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
@@ -338,6 +351,14 @@ def _first_line(exc: Exception) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def _loops(path: Path) -> bool:
+    try:
+        os.stat(path)
+    except OSError as exc:
+        return exc.errno == errno.ELOOP
+    return False
+
+
 def _kind_or_fail(path: Path) -> str | None:
     """The slfm kind of the Parquet file at path, None for a readable Parquet file that is not ours.
 
@@ -345,7 +366,7 @@ def _kind_or_fail(path: Path) -> str | None:
     one rewritten without it, or stamped as another kind, would otherwise vanish from the report.
     """
     if not path.is_file():
-        what = ("a dangling link" if path.is_symlink() and not path.exists()
+        what = ("a symlink loop" if _loops(path) else "a dangling link" if path.is_symlink() and not path.exists()
                 else "a folder" if path.is_dir() else "not a regular file")
         raise TableError(f"report: cannot read {path}: {what}")
     try:
