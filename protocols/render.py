@@ -312,7 +312,7 @@ def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: p
         values = pd.to_numeric(chosen[column], errors="coerce")
         bad = chosen[~values.between(-1, K - 1) | (values != values.round())]
         if len(bad):
-            raise ConfigError(f"state {int(bad.state_id.iloc[0])}: {column} {bad[column].iloc[0]!r} is not a branch "
+            raise ConfigError(f"state {int(bad.state_id.iloc[0])}: {column} {bad[column].iloc[0]} is not a branch "
                               f"of this checkpoint (-1 or a handle 0..{K - 1}); the table does not match it")
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)

@@ -11,6 +11,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from cli_errors import single_error
@@ -283,3 +284,77 @@ def test_sweep_refuses_bad_options_before_any_job(no_sweep, tmp_path, args, need
 def test_control_range_options(tmp_path, args, needles):
     single_error(invoke("control", "--checkpoint", tmp_path / "none", "--out", tmp_path / "o", *args), *needles)
     assert not (tmp_path / "o").exists()
+
+
+# --- render: tables and folders it cannot use, each one error line before any frame -----------------
+
+@pytest.fixture(scope="module")
+def av_run(tmp_path_factory):
+    """A tiny point-mass SL-FM run, deployed (2 episodes) and intervened on (2 states)."""
+    from tiny import train_avoiding
+
+    root = tmp_path_factory.mktemp("render")
+    run = train_avoiding(root, ("slfm",))["slfm"]
+    tables = root / "tables"
+    assert invoke("deploy", "--checkpoint", run, "--out", tables, "--episodes", 2, "--no-progress").exit_code == 0
+    result = invoke("intervene", "--checkpoint", run, "--out", tables, "--states", 2, "--entropy-threshold", 0,
+                    "--no-progress")
+    assert result.exit_code == 0, result.output
+    return run, tables
+
+
+def rewritten(path: Path, target: Path, edit) -> Path:
+    """The table at path with its rows edited, written as slfm writes it (so its digest matches) to target."""
+    from slfm_cli.core.tables import ROWS_DIGEST, read_table, write_table
+
+    df, meta = read_table(path)
+    write_table(edit(df), target, meta["kind"], meta["config"],
+                {k: v for k, v in meta.items() if k not in ("kind", "config", ROWS_DIGEST)})
+    return target
+
+
+def control_table(av_run, tmp_path, schedule: str) -> Path:
+    """A route-control table of the run whose one reached target has `schedule`."""
+    from slfm_cli.core.tables import write_table
+    from tasks.registry import load_checkpoint
+
+    run, _ = av_run
+    df = pd.DataFrame({"method": "slfm", "seed": 0, "target": ["012"], "search": "exhaustive", "slots": 1,
+                       "every": 5, "fit_episodes": 2, "fit_success": 1.0, "test_success": 1.0, "free_success": 0.5,
+                       "schedule": schedule, "path_episode": 1000, "path": [[0.5, -0.28]], "backend": "pointmass",
+                       "l3_radius": 0.025})
+    return write_table(df, tmp_path / "avoiding_control-slfm-s0-t.parquet", "avoiding_control",
+                       load_checkpoint(run).cfg.to_dict(),
+                       {"control": {"every": 5, "seed": 0, "search": "exhaustive"}, "ppo": None})
+
+
+def render(table, *extra):
+    return invoke("render", table, "--no-progress", *extra)
+
+
+def test_render_refuses_a_folder_where_its_gif_goes(av_run, tmp_path):
+    _, tables = av_run
+    (tmp_path / "episode-slfm-s0-e0.gif").mkdir()
+    single_error(render(tables / "avoiding_steps-slfm-s0.parquet", "--out", tmp_path), "--out",
+                 "episode-slfm-s0-e0.gif", "folder")
+
+
+@pytest.mark.parametrize("schedule", ["9", "1x"])
+def test_render_of_a_control_schedule_the_checkpoint_cannot_follow_is_one_error(av_run, tmp_path, schedule):
+    run, _ = av_run
+    single_error(render(control_table(av_run, tmp_path, schedule), "--checkpoint", run, "--out", tmp_path / "v"),
+                 "target 012", f"schedule '{schedule}'", "handles")
+
+
+def test_render_of_a_target_that_is_not_a_route_says_so(av_run, tmp_path):
+    run, _ = av_run
+    line = single_error(render(control_table(av_run, tmp_path, "1"), "--checkpoint", run, "--targets", "999",
+                               "--out", tmp_path / "v"), "999", "not a route")
+    assert "not reached" not in line
+
+
+def test_render_of_branches_of_a_handle_the_checkpoint_lacks_is_one_error(av_run, tmp_path):
+    run, tables = av_run
+    table = rewritten(next(tables.glob("avoiding_interventions-*.parquet")),
+                      tmp_path / "avoiding_interventions-slfm-s0.parquet", lambda df: df.assign(handle_a=77))
+    single_error(render(table, "--checkpoint", run, "--out", tmp_path / "v"), "handle_a 77", "not a branch")
