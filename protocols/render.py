@@ -275,6 +275,7 @@ def render_episodes(task: Task, evaluation: Evaluation, episodes: pd.DataFrame, 
     missing = [e for e in which if e not in known]
     if missing:
         raise ConfigError(f"episode(s) {missing[:5]} are not in the table (it holds {len(known)} episodes)")
+    _check_finite(steps[steps.episode.isin(which)])
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)
     written = []
@@ -290,6 +291,16 @@ def render_episodes(task: Task, evaluation: Evaluation, episodes: pd.DataFrame, 
         close()
         sim.close()
     return written
+
+
+def _check_finite(steps: pd.DataFrame) -> None:
+    """The per-step rows a clip replays hold numbers: a NaN there is the table's, not the policy's."""
+    for column in steps.columns:
+        values = steps[column]
+        if pd.api.types.is_float_dtype(values) and not np.isfinite(values.to_numpy()).all():
+            bad = steps[~np.isfinite(values.to_numpy())].iloc[0]
+            raise ConfigError(f"the steps table holds a non-finite {column} (NaN or inf) at episode "
+                              f"{int(bad.episode)}, step {int(bad.step)}: it is not as slfm deploy wrote it")
 
 
 def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd.DataFrame, meta: dict,

@@ -76,6 +76,8 @@ def _disk_full_message(exc: BaseException, params: dict) -> str:
     file = next((e.filename for e in (exc, exc.__cause__, exc.__context__)
                  if isinstance(e, OSError) and e.filename), None)
     given = next((params[name] for name in ("out", "results", "runs") if params.get(name)), None)
+    if given is None and params.get("table"):  # render: the videos go beside the table
+        given = Path(params["table"]).parent / "videos"
     folder = Path(os.fsdecode(file)).parent if file else Path(given) if given else (params.get("dirs") or [Path()])[0]
     try:
         free = f"{_size(shutil.disk_usage(folder).free)} free"
@@ -104,6 +106,8 @@ class _Command(TyperCommand):
                     _fail(f"{_option_name(param)} {_shown(path)} {problem}")
         try:
             return super().invoke(ctx)
+        except typer.Exit:
+            raise  # reported already, in its one line
         except Exception as exc:
             if not _is_disk_full(exc):
                 raise
@@ -224,8 +228,9 @@ def _video_after_run(table: Path, checkpoint: Path | None, n: int, data, progres
         first_rule = df.decision_rule.iloc[0]
         ids = ",".join(str(i) for i in sorted(set(df.state_id[df.decision_rule == first_rule]))[:n])
     try:
-        written = _render_table(table, checkpoint, ids, ids, None, None, VideoOptions(), data, progress, targets)
-    except (RenderError, ReproductionError) as exc:
+        written = _render_table(table, checkpoint, ids, ids, None, None, VideoOptions(), data, progress, targets,
+                                option="the tables are written, the video is not: its folder")
+    except (RenderError, ReproductionError, *_known_errors()) as exc:
         _fail(f"the tables are written; rendering their videos failed: {exc}")
     for files in written:
         typer.echo(f"wrote {files['mp4']}")
@@ -1026,7 +1031,7 @@ def render(
 
 
 def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out, opts, data, progress,
-                  targets: str = "all"):
+                  targets: str = "all", option: str = "--out"):
     from protocols.render import check_table_checkpoint, parse_ids, record_sources, render_branches, render_episodes
     from slfm_cli.core.config import ConfigError
     from slfm_cli.core.tables import read_table, table_kind
@@ -1044,7 +1049,7 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
     if (what in ("samples", "paths")) == t.simulated:
         raise ConfigError(f"{table} is not a table slfm renders (task '{t.name}' writes no {what} table)")
     choose_gl_backend()
-    out_dir = _output_dir(table.parent / "videos" if out is None else out, "--out",
+    out_dir = _output_dir(table.parent / "videos" if out is None else out, option,
                           written=("*.mp4", "*.png", "*.gif", "*.json"))
     stem = table.name.removesuffix(".parquet")
     if not stem.startswith(f"{kind}-") or stem == f"{kind}-":

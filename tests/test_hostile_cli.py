@@ -358,3 +358,43 @@ def test_render_of_branches_of_a_handle_the_checkpoint_lacks_is_one_error(av_run
     table = rewritten(next(tables.glob("avoiding_interventions-*.parquet")),
                       tmp_path / "avoiding_interventions-slfm-s0.parquet", lambda df: df.assign(handle_a=77))
     single_error(render(table, "--checkpoint", run, "--out", tmp_path / "v"), "handle_a 77", "not a branch")
+
+
+# --- errors that named the wrong thing ----------------------------------------------------------------
+
+def test_render_of_a_steps_table_holding_nan_blames_the_table(av_run, tmp_path):
+    _, tables = av_run
+    rewritten(tables / "avoiding_episodes-slfm-s0.parquet", tmp_path / "avoiding_episodes-slfm-s0.parquet",
+              lambda df: df)
+    steps = rewritten(tables / "avoiding_steps-slfm-s0.parquet", tmp_path / "avoiding_steps-slfm-s0.parquet",
+                      lambda df: df.assign(des_x=np.where(df.step == 3, np.nan, df.des_x)))
+    line = single_error(render(steps, "--out", tmp_path / "v"), "steps table holds a non-finite des_x",
+                        "episode 0, step 3")
+    assert "policy" not in line
+
+
+def test_render_on_a_full_disk_names_the_video_folder(av_run, tmp_path, monkeypatch):
+    def full(*args, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("protocols.render.render_episodes", full)
+    _, tables = av_run
+    line = single_error(render(tables / "avoiding_steps-slfm-s0.parquet"), "no space left",
+                        str(tables / "videos"))
+    assert "device of . " not in line
+
+
+def test_deploy_video_onto_a_folder_where_the_mp4_goes_says_the_tables_were_written(av_run, tmp_path):
+    run, _ = av_run
+    (tmp_path / "videos" / "episode-slfm-s0-e0.mp4").mkdir(parents=True)
+    line = single_error(invoke("deploy", "--checkpoint", run, "--out", tmp_path, "--episodes", 2, "--video", 1,
+                               "--no-progress"), "the tables are written, the video is not",
+                        "episode-slfm-s0-e0.mp4")
+    assert "--out" not in line
+    assert (tmp_path / "avoiding_episodes-slfm-s0.parquet").is_file()
+
+
+def test_deploy_of_a_simulated_task_on_a_full_disk_is_one_error_line(av_run, tmp_path, full_disk):
+    run, _ = av_run
+    single_error(invoke("deploy", "--checkpoint", run, "--out", tmp_path / "o", "--episodes", 2, "--no-progress"),
+                 "No space left on device", str(tmp_path / "o"))
