@@ -72,6 +72,7 @@ SOURCE_NOISE = ("stream", "zero")
 MIN_TEST_EPISODES = 32  # held-out streams per target: fewer make its test success rate too coarse to compare
 MAX_RANGE_EPISODES = 100_000  # a range's rollouts run as one batch (as deploy --episodes)
 MAX_EXHAUSTIVE = 4096  # schedules an exhaustive search rolls out on every fit stream
+MAX_SEARCH_STEPS = 2**28  # env steps a search may take: its rollouts (schedules x fit streams) x the task's horizon
 NO_PATH = {"path_episode": -1, "path": None, "path_handle": None, "path_decisions": None}  # rows with no figure path
 
 
@@ -446,12 +447,27 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: St
     return SearchResult(Plans.concatenate(drawn_plans), options, history)
 
 
+def _check_search_size(cfg: ControlConfig, steering: Steering, horizon: int) -> None:
+    """Refuse, before any rollout, a search whose rollouts x horizon exceed MAX_SEARCH_STEPS."""
+    n_fit = cfg.fit_episodes[1] - cfg.fit_episodes[0]
+    if cfg.search == "exhaustive":
+        schedules, what = steering.n_options ** cfg.slots, f"{steering.n_options}^{cfg.slots} schedules"
+    else:
+        schedules, what = cfg.population * cfg.iterations, f"{cfg.population} x {cfg.iterations} CEM candidates"
+    steps = schedules * n_fit * horizon
+    if schedules <= MAX_EXHAUSTIVE and steps > MAX_SEARCH_STEPS:
+        raise ConfigError(f"--search {cfg.search}: {what} on {n_fit} fit episodes of up to {horizon} steps is "
+                          f"{steps:.3g} env steps, over the limit of {MAX_SEARCH_STEPS:.3g}; use fewer --fit-episodes "
+                          "or --slots, or split the fit range over several runs")
+
+
 def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.DataFrame:
     """One row per target: chosen schedule, fit and test success, free baseline, test route histogram, the
     per-stream outcomes and the best-of-N curve."""
     steering = steering_for(ck, cfg)
     zero = cfg.source_noise == "zero"
     zero_handle, fixed_draw = zero and cfg.interface == "handle", zero and cfg.interface == "noise"
+    _check_search_size(cfg, steering, bench.evaluation.horizon or bench.task.horizon)
     fit = np.arange(*cfg.fit_episodes)
     test = np.arange(*cfg.test_episodes)
     result = (_exhaustive if cfg.search == "exhaustive" else _cem)(ck, cfg, bench, steering, fit)

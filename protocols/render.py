@@ -32,7 +32,7 @@ from slfm_cli.core.task_contract import Evaluation, ReproductionError, Task
 
 from .intervene import intervention_kind, plan_branches
 from .rollout import CallLog, Intervention, Rollouts
-from .video import Panel, compose, write_gif, write_mp4, write_poster
+from .video import Panel, VideoWriter, compose, write_poster
 
 FREE_COLOUR = 7  # grey (tab10): the trail of a method without handles outside its noise window
 __all__ = ["ReproductionError"]  # raised here, defined with the task contract
@@ -188,10 +188,20 @@ def calls_handles(log: CallLog, n_rows: int) -> list[np.ndarray]:
 # --- drawing -----------------------------------------------------------------------------------
 
 def render_clip(clip: Clip, draw, on_frame=None) -> list[np.ndarray]:
-    """The frames of a clip. `draw(state, trail_xy, trail_colours)` pictures one panel; a panel whose
-    track has ended holds its last picture, and the shared prefix is drawn once per frame."""
+    """The frames of a clip (`clip_frames`), as a list."""
+    frames = []
+    for frame in clip_frames(clip, draw):
+        frames.append(frame)
+        if on_frame is not None:
+            on_frame()
+    return frames
+
+
+def clip_frames(clip: Clip, draw):
+    """The frames of a clip, one at a time. `draw(state, trail_xy, trail_colours)` pictures one panel; a panel
+    whose track has ended holds its last picture, and the shared prefix is drawn once per frame."""
     n_frames = max(t.length for t in clip.tracks)
-    frames, last = [], [None] * len(clip.tracks)
+    last = [None] * len(clip.tracks)
     for t in range(n_frames):
         shared = None
         panels = []
@@ -209,10 +219,7 @@ def render_clip(clip: Clip, draw, on_frame=None) -> list[np.ndarray]:
         open_ = any(p.highlight for p in panels)
         step = t if clip.frame_steps is None else clip.frame_steps[t]
         header = clip.header + (" | WINDOW OPEN" if open_ else "") + f" | {clip.step_label} {step}"
-        frames.append(compose(panels, header))
-        if on_frame is not None:
-            on_frame()
-    return frames
+        yield compose(panels, header)
 
 
 def scene_of(task: Task, sim, opts) -> tuple:
@@ -255,15 +262,31 @@ def _progress(enabled: bool, total: int, label: str):
     return bar, bar.add_task(label, total=total)
 
 
+MAX_FRAMES = 10_000  # frames of one video (a 1000-step crossing flow held 5 frames a step: 5005)
+
+
+def check_frames(n_frames: int, what: str) -> None:
+    if n_frames > MAX_FRAMES:
+        raise ConfigError(f"{what} would make a video of {n_frames} frames, over the limit of {MAX_FRAMES}; is the "
+                          "table as slfm wrote it?")
+
+
 def _write(clip: Clip, draw, stem: Path, opts: VideoOptions, progress: bool, label: str) -> dict[str, Path]:
-    bar, task = _progress(progress, max(t.length for t in clip.tracks), label)
-    with bar:
-        frames = render_clip(clip, draw, on_frame=lambda: bar.advance(task))
+    """The clip's MP4, poster and GIF, its frames streamed to the encoder as they are drawn."""
+    n_frames = max(t.length for t in clip.tracks)
+    check_frames(n_frames, label)
+    poster_at = clip.poster_frame % n_frames
     named = lambda ext: stem.parent / f"{stem.name}.{ext}"  # noqa: E731 (stems may hold dots)
-    out = {"mp4": write_mp4(frames, named("mp4"), opts.fps),
-           "poster": write_poster(frames[clip.poster_frame], named("png"))}
+    bar, task = _progress(progress, n_frames, label)
+    with bar, VideoWriter(named("mp4"), opts.fps, n_frames, named("gif") if opts.gif else None) as writer:
+        for i, frame in enumerate(clip_frames(clip, draw)):
+            writer.append(frame)
+            if i == poster_at:
+                poster = frame
+            bar.advance(task)
+    out = {"mp4": named("mp4"), "poster": write_poster(poster, named("png"))}
     if opts.gif:
-        out["gif"] = write_gif(frames, named("gif"), opts.fps)
+        out["gif"] = named("gif")
     return out
 
 
@@ -504,10 +527,11 @@ def render_crossing(paths: pd.DataFrame, out_dir: Path, prefix: str, opts: Video
 
     if paths.empty:
         raise ConfigError("the paths table has no rows (deploy with --paths > 0)")
+    n_steps = int(paths.step.max())
+    check_frames((n_steps + 1) * CROSSING_HOLD, f"a crossing flow of {n_steps} Euler steps")
     groups = list(paths.groupby(["state", "kind"], sort=True))
     side = min(opts.width, opts.height)
     scenes = [CrossingScene(g, side, side) for _, g in groups]
-    n_steps = int(paths.step.max())
     steps = [s for s in range(n_steps + 1) for _ in range(CROSSING_HOLD)]
     tracks = [Track(steps, np.zeros((len(steps), 2)), np.zeros(len(steps), dtype=np.int64),
                     f"state {state:g} | {kind} paths" + (" (colour = handle)" if (g.handle >= 0).any() else ""))

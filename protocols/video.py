@@ -99,14 +99,21 @@ def write_mp4(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     return path
 
 
-def write_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
-    """A small looping GIF: every GIF_STRIDE-th frame at 1/GIF_SCALE size, atomically."""
+def _gif_image(frame: np.ndarray):
     from PIL import Image
 
-    path.parent.mkdir(parents=True, exist_ok=True)
+    return Image.fromarray(frame).resize((frame.shape[1] // GIF_SCALE, frame.shape[0] // GIF_SCALE),
+                                         Image.Resampling.BOX)
+
+
+def write_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
+    """A small looping GIF: every GIF_STRIDE-th frame at 1/GIF_SCALE size, atomically."""
     picked = frames[::GIF_STRIDE] + ([frames[-1]] if (len(frames) - 1) % GIF_STRIDE else [])
-    images = [Image.fromarray(f).resize((f.shape[1] // GIF_SCALE, f.shape[0] // GIF_SCALE), Image.Resampling.BOX)
-              for f in picked]
+    return _save_gif([_gif_image(f) for f in picked], path, fps)
+
+
+def _save_gif(images: list, path: Path, fps: int) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _temporary(path)
     try:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], loop=0,
@@ -115,6 +122,65 @@ def write_gif(frames: list[np.ndarray], path: Path, fps: int) -> Path:
     finally:
         tmp.unlink(missing_ok=True)
     return path
+
+
+MAX_GIF_BYTES = 512 * 2**20  # the GIF's frames, held until it is written (PIL writes a GIF whole)
+
+
+class VideoWriter:
+    """The MP4 of frames handed over one at a time (each goes to the encoder as it comes; no frame list is
+    kept) and the GIF of the same frames as `write_gif` makes it, whose smaller frames are held, up to
+    MAX_GIF_BYTES; both written atomically on `close`, neither on an error."""
+
+    def __init__(self, mp4: Path, fps: int, n_frames: int, gif: Path | None = None):
+        import imageio.v2 as imageio
+
+        self.mp4, self.gif, self.fps, self.n_frames = mp4, gif, fps, n_frames
+        mp4.parent.mkdir(parents=True, exist_ok=True)
+        self.tmp = _temporary(mp4)
+        self.writer = imageio.get_writer(self.tmp, format="FFMPEG", mode="I", fps=fps, codec="libx264", quality=6,
+                                         pixelformat="yuv420p", macro_block_size=MACRO_BLOCK,
+                                         ffmpeg_log_level="error")
+        self.count, self.picked, self.last = 0, [], None
+
+    def append(self, frame: np.ndarray) -> None:
+        if self.gif is not None:
+            if self.count == 0:
+                self._check_gif_size(frame)
+            if self.count % GIF_STRIDE == 0:
+                self.picked.append(_gif_image(frame))
+            self.last = frame
+        self.writer.append_data(frame)
+        self.count += 1
+
+    def _check_gif_size(self, frame: np.ndarray) -> None:
+        from slfm_cli.core.config import ConfigError
+
+        held = (self.n_frames // GIF_STRIDE + 2) * frame.nbytes // GIF_SCALE**2
+        if held > MAX_GIF_BYTES:
+            raise ConfigError(f"the GIF of {self.n_frames} frames of {frame.shape[1]}x{frame.shape[0]} would hold "
+                              f"{held / 2**20:.0f} MiB of frames, over the limit of {MAX_GIF_BYTES // 2**20} MiB: "
+                              "render with --no-gif, a smaller --width/--height, or fewer states per video")
+
+    def close(self) -> None:
+        self.writer.close()
+        os.replace(self.tmp, self.mp4)
+        if self.gif is not None and self.count:
+            tail = [_gif_image(self.last)] if (self.count - 1) % GIF_STRIDE else []
+            _save_gif(self.picked + tail, self.gif, self.fps)
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, kind, exc, tb) -> None:
+        try:
+            if kind is None:
+                self.close()
+            else:
+                self.writer.close()
+        finally:
+            self.tmp.unlink(missing_ok=True)
+            self.picked = []
 
 
 def write_poster(frame: np.ndarray, path: Path) -> Path:

@@ -476,8 +476,14 @@ def intervene(
         protocol = t.protocol({"decision": decision, "depths": depths, "near": near})
         states = protocol.n_states if states is None else states
         chunk = protocol.chunk if chunk is None else chunk
-        if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
-            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
+        if not (1 <= states <= 100_000 and 1 <= chunk and candidates >= 0):
+            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates >= 0")
+        searched = candidates or protocol.candidates_per_state * states
+        if searched > MAX_CANDIDATES:
+            raise ConfigError(f"--candidates: {searched} free episodes searched for matched states"
+                              f"{'' if candidates else f' ({protocol.candidates_per_state} per --states)'} is over "
+                              f"the limit of {MAX_CANDIDATES} (they run as one batch, as deploy --episodes); search "
+                              "fewer and run the rest as another intervention with another --seed")
         if entropy_threshold is not None and not 0.0 <= entropy_threshold <= 1.0:
             raise ConfigError("--entropy-threshold must lie in [0, 1]")
         if seed is not None:
@@ -985,6 +991,7 @@ def report(
     typer.echo(text)
 
 
+MAX_CANDIDATES = 100_000  # free episodes one intervention searches for matched states (one batch)
 VIDEO_KINDS = ("episodes", "steps", "interventions", "control", "samples", "paths")  # of a task's tables
 
 

@@ -398,3 +398,48 @@ def test_deploy_of_a_simulated_task_on_a_full_disk_is_one_error_line(av_run, tmp
     run, _ = av_run
     single_error(invoke("deploy", "--checkpoint", run, "--out", tmp_path / "o", "--episodes", 2, "--no-progress"),
                  "No space left on device", str(tmp_path / "o"))
+
+
+# --- memory and time: bounded up front, one line stating the limit and how to split the work ------------
+
+def test_a_control_search_of_too_many_rollout_steps_is_refused_before_any_rollout(av_run, tmp_path, monkeypatch):
+    monkeypatch.setattr("protocols.control.rollout_schedules", lambda *a, **k: pytest.fail("a rollout ran"))
+    run, _ = av_run
+    single_error(invoke("control", "--checkpoint", run, "--out", tmp_path / "o", "--slots", 6, "--every", 1,
+                        "--fit-episodes", "0-999"), "4^6 schedules on 1000 fit episodes", "limit",
+                 "fewer --fit-episodes")
+
+
+def test_intervene_refuses_more_candidates_than_one_batch_holds(av_run, tmp_path, monkeypatch):
+    monkeypatch.setattr("protocols.intervene.intervene", lambda *a, **k: pytest.fail("the search ran"))
+    run, _ = av_run
+    single_error(invoke("intervene", "--checkpoint", run, "--out", tmp_path / "o", "--candidates", 1_000_000),
+                 "--candidates", "1000000", "limit of 100000", "another --seed")
+    single_error(invoke("intervene", "--checkpoint", run, "--out", tmp_path / "o", "--states", 100_000),
+                 "400000", "4 per --states")
+
+
+def test_a_crossing_paths_table_of_100000_steps_is_refused_before_drawing(crossing_ck, tmp_path):
+    out = tmp_path / "res"
+    assert invoke("deploy", "--checkpoint", crossing_ck, "--out", out, "--samples", 8).exit_code == 0
+    paths = next(out.glob("crossing_paths-*.parquet"))
+    rewritten(paths, paths, lambda df: df.assign(step=np.where(df.index == 0, 100_000, df.step)))
+    single_error(invoke("render", next(out.glob("crossing_samples-*.parquet")), "--no-progress"),
+                 "100000 Euler steps", "500005 frames", "limit of 10000")
+
+
+def test_videos_stream_their_frames_and_bound_what_the_gif_holds(tmp_path):
+    from protocols import video
+
+    frames = [np.full((64, 96, 3), 20 * i, dtype=np.uint8) for i in range(5)]
+    with video.VideoWriter(tmp_path / "a.mp4", 10, len(frames), tmp_path / "a.gif") as writer:
+        for frame in frames:
+            writer.append(frame)
+        assert len(writer.picked) == 3 and writer.picked[0].size == (48, 32)  # GIF frames only, at half size
+    assert len(video.read_mp4(tmp_path / "a.mp4")) == 5
+    assert (tmp_path / "a.gif").read_bytes() == video.write_gif(frames, tmp_path / "b.gif", 10).read_bytes()
+    big = np.zeros((1080 * 2 + 40, 1920 * 2, 3), dtype=np.uint8)  # four 1920x1080 branch panels
+    with pytest.raises(config.ConfigError, match=r"limit of 512 MiB: render with --no-gif"):
+        with video.VideoWriter(tmp_path / "c.mp4", 10, 250, tmp_path / "c.gif") as writer:
+            writer.append(big)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "a.mp4", "b.gif"]  # nothing half-written

@@ -311,3 +311,15 @@ def test_a_symlink_loop_of_tables_is_one_error_naming_it(results):
     os.symlink(results / "b.parquet", results / "a.parquet")
     os.symlink(results / "a.parquet", results / "b.parquet")
     single_error(report(results), "a.parquet", "a symlink loop")
+
+
+def test_a_report_over_more_tables_than_it_reads_in_reasonable_time_is_refused_up_front(tmp_path, monkeypatch):
+    from slfm_cli.report import loading
+
+    monkeypatch.setattr(loading, "MAX_TABLES", 20)  # stands for 2000: the rule, not the files, is tested
+    monkeypatch.setattr(loading, "read_table", lambda *a, **k: pytest.fail("a table was read"))
+    d = tmp_path / "many"
+    d.mkdir()
+    for seed in range(21):
+        pd.DataFrame({"a": [1, 2]}).to_parquet(d / f"t{seed}.parquet")
+    single_error(report(d), "21 Parquet files", "limit of 20", "fewer folders")

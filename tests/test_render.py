@@ -143,7 +143,7 @@ def test_rendering_leaves_the_tables_byte_identical(runs, tmp_path):
     assert result.exit_code == 0, result.output
     assert _digest(tables) == before
     assert sorted(p.name for p in (tmp_path / "e").iterdir()) == sorted(
-        f"episode-slfm-s0-e{e}.{ext}" for e in (0, 1) for ext in ("mp4", "gif", "png"))
+        f"episode-slfm-s0-e{e}.{ext}" for e in (0, 1) for ext in ("mp4", "gif", "png", "json"))
 
 
 def test_a_checkpoint_of_another_run_is_refused(runs, tmp_path):

@@ -40,6 +40,7 @@ def _slfm_name() -> re.Pattern:
     return re.compile(rf"({'|'.join(slfm_kinds())})-.+-s\d+(-.*)?\.parquet")
 
 
+@functools.cache  # cleared by every collect_inputs: the registry is read once per report, not once per table
 def table_schema(kind: str) -> TableSchema | None:
     """The schema the writer of a kind declares (protocols/deploy, intervene, control, sources; a sampling task's
     own), None for a kind the report reads no columns of."""
@@ -125,6 +126,8 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
     trained with different settings are each a TableError naming the file(s), so a report never
     silently covers fewer or more runs than the folders hold. A folder named twice is read once.
     """
+    table_schema.cache_clear()
+    _check_table_count(dirs)
     found: dict[str, list[_Table]] = {}
     flagged: list[tuple[Path, int, int]] = []
     unread: list[tuple[Path, str]] = []
@@ -181,6 +184,16 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
                for folder, n in below.items()]
     return Inputs({k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}, flagged,
                   unread, [t.path for v in found.values() for t in v])
+
+
+MAX_TABLES = 2000  # Parquet files one report reads (each costs tens of ms to check and label)
+
+
+def _check_table_count(dirs: list[Path]) -> None:
+    n = sum(1 for d in dict.fromkeys(d.resolve() for d in dirs if d.is_dir()) for _ in d.glob("*.parquet"))
+    if n > MAX_TABLES:
+        raise TableError(f"report: the folders hold {n} Parquet files, over the limit of {MAX_TABLES} per report; "
+                         "report fewer folders at a time (e.g. one per method or setting)")
 
 
 def _in_subfolders(dirs: list[Path], read: set[Path]) -> list[Path]:
