@@ -87,7 +87,7 @@ def add_training_machine(machines: list[dict], first_epoch: int, last_epoch: int
 def training_provenance(ck: Checkpoint) -> dict:
     """What a table made from a checkpoint records of its training (beside its own `machine`, the deploying one):
     the machines it was trained on and the SHA-256 of its model file."""
-    return {"training_machines": training_machines(ck), "checkpoint_sha256": ck.sha256}
+    return {"training_machines": training_machines(ck), "checkpoint_sha256": getattr(ck, "sha256", None)}
 
 
 @dataclass
