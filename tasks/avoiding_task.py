@@ -152,7 +152,9 @@ class AvoidingTask(Task):
         episodes_df.insert(1, "name", names)
         meta = {"backend": backend, "l3_radius": radius, "source": str(sequences) if sequences else "demos"}
         summary = (f"replayed {len(episodes_df)} sequences on {backend}: success {episodes_df.success.mean():.3f}, "
-                   f"collisions {int(episodes_df.collision.sum())}")
+                   f"collisions {int(episodes_df.collision.sum())}"
+                   + (f", unstable {int(episodes_df.unstable.sum())} (the simulator found a step unstable: failed)"
+                      if episodes_df.unstable.any() else ""))
         return Replay(steps, episodes_df, meta, f"{source}-{backend}-r{radius:g}", summary)
 
     def on_physics(self, physics, tag: str = "", owned: bool = False) -> Evaluation:
@@ -222,7 +224,8 @@ class AvoidingTask(Task):
     def describe(self, state, row: int) -> str:
         from tasks.avoiding import MAX_STEPS
 
-        outcome = ("success" if state.success[row] else "timeout" if state.steps[row] >= MAX_STEPS else "collision")
+        outcome = ("success" if state.success[row] else "unstable" if state.unstable[row]
+                   else "timeout" if state.steps[row] >= MAX_STEPS else "collision")
         return f"{self.outcomes(state)[row]} | {outcome}"
 
     def replay_episode(self, sim, steps, episode_row) -> tuple[list, np.ndarray, str]:
@@ -248,7 +251,8 @@ class AvoidingTask(Task):
             raise ReproductionError(f"episode {episode_row.episode}: the replay ends after {int(final.steps[0])} "
                                     f"steps (success {bool(final.success[0])}); the table says "
                                     f"{int(episode_row.steps)} (success {bool(episode_row.success)})")
-        outcome = "success" if episode_row.success else ("collision" if episode_row.collision else "timeout")
+        outcome = ("success" if episode_row.success else "collision" if episode_row.collision
+                   else "unstable" if getattr(episode_row, "unstable", False) else "timeout")
         return states, self.trail(sim, np.asarray(states)), (f"episode {episode_row.episode} | route "
                                                              f"{episode_row.route} | {outcome}")
 

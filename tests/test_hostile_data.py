@@ -280,4 +280,5 @@ def test_a_setpoint_that_makes_the_simulator_unstable_is_a_failure_marked_unstab
     assert bad.done and not bad.success and not bad.collision and bad.steps == 1
     ended = steps[steps.episode == 1]
     assert len(ended) == 1 and abs(ended.obs_x.iloc[0] - 0.52) < 0.01  # its last position, not a reset (0, 0)
-    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and "unstable" not in result.output
+    assert "unstable 1" in result.output
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists() and "WARNING" not in result.output  # MuJoCo's own warning
