@@ -19,6 +19,7 @@ intervention window is open, and the header says so.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,7 +32,7 @@ from slfm_cli.core.task_contract import Evaluation, ReproductionError, Task
 
 from .intervene import intervention_kind, plan_branches
 from .rollout import CallLog, Intervention, Rollouts
-from .video import Panel, compose, write_gif, write_mp4, write_poster
+from .video import Panel, VideoWriter, compose, write_poster
 
 FREE_COLOUR = 7  # grey (tab10): the trail of a method without handles outside its noise window
 __all__ = ["ReproductionError"]  # raised here, defined with the task contract
@@ -187,10 +188,20 @@ def calls_handles(log: CallLog, n_rows: int) -> list[np.ndarray]:
 # --- drawing -----------------------------------------------------------------------------------
 
 def render_clip(clip: Clip, draw, on_frame=None) -> list[np.ndarray]:
-    """The frames of a clip. `draw(state, trail_xy, trail_colours)` pictures one panel; a panel whose
-    track has ended holds its last picture, and the shared prefix is drawn once per frame."""
+    """The frames of a clip (`clip_frames`), as a list."""
+    frames = []
+    for frame in clip_frames(clip, draw):
+        frames.append(frame)
+        if on_frame is not None:
+            on_frame()
+    return frames
+
+
+def clip_frames(clip: Clip, draw):
+    """The frames of a clip, one at a time. `draw(state, trail_xy, trail_colours)` pictures one panel; a panel
+    whose track has ended holds its last picture, and the shared prefix is drawn once per frame."""
     n_frames = max(t.length for t in clip.tracks)
-    frames, last = [], [None] * len(clip.tracks)
+    last = [None] * len(clip.tracks)
     for t in range(n_frames):
         shared = None
         panels = []
@@ -208,10 +219,7 @@ def render_clip(clip: Clip, draw, on_frame=None) -> list[np.ndarray]:
         open_ = any(p.highlight for p in panels)
         step = t if clip.frame_steps is None else clip.frame_steps[t]
         header = clip.header + (" | WINDOW OPEN" if open_ else "") + f" | {clip.step_label} {step}"
-        frames.append(compose(panels, header))
-        if on_frame is not None:
-            on_frame()
-    return frames
+        yield compose(panels, header)
 
 
 def scene_of(task: Task, sim, opts) -> tuple:
@@ -254,15 +262,31 @@ def _progress(enabled: bool, total: int, label: str):
     return bar, bar.add_task(label, total=total)
 
 
+MAX_FRAMES = 10_000  # frames of one video (a 1000-step crossing flow held 5 frames a step: 5005)
+
+
+def check_frames(n_frames: int, what: str) -> None:
+    if n_frames > MAX_FRAMES:
+        raise ConfigError(f"{what} would make a video of {n_frames} frames, over the limit of {MAX_FRAMES}; is the "
+                          "table as slfm wrote it?")
+
+
 def _write(clip: Clip, draw, stem: Path, opts: VideoOptions, progress: bool, label: str) -> dict[str, Path]:
-    bar, task = _progress(progress, max(t.length for t in clip.tracks), label)
-    with bar:
-        frames = render_clip(clip, draw, on_frame=lambda: bar.advance(task))
+    """The clip's MP4, poster and GIF, its frames streamed to the encoder as they are drawn."""
+    n_frames = max(t.length for t in clip.tracks)
+    check_frames(n_frames, label)
+    poster_at = clip.poster_frame % n_frames
     named = lambda ext: stem.parent / f"{stem.name}.{ext}"  # noqa: E731 (stems may hold dots)
-    out = {"mp4": write_mp4(frames, named("mp4"), opts.fps),
-           "poster": write_poster(frames[clip.poster_frame], named("png"))}
+    bar, task = _progress(progress, n_frames, label)
+    with bar, VideoWriter(named("mp4"), opts.fps, n_frames, named("gif") if opts.gif else None) as writer:
+        for i, frame in enumerate(clip_frames(clip, draw)):
+            writer.append(frame)
+            if i == poster_at:
+                poster = frame
+            bar.advance(task)
+    out = {"mp4": named("mp4"), "poster": write_poster(poster, named("png"))}
     if opts.gif:
-        out["gif"] = write_gif(frames, named("gif"), opts.fps)
+        out["gif"] = named("gif")
     return out
 
 
@@ -274,6 +298,7 @@ def render_episodes(task: Task, evaluation: Evaluation, episodes: pd.DataFrame, 
     missing = [e for e in which if e not in known]
     if missing:
         raise ConfigError(f"episode(s) {missing[:5]} are not in the table (it holds {len(known)} episodes)")
+    _check_finite(steps[steps.episode.isin(which)])
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)
     written = []
@@ -291,6 +316,16 @@ def render_episodes(task: Task, evaluation: Evaluation, episodes: pd.DataFrame, 
     return written
 
 
+def _check_finite(steps: pd.DataFrame) -> None:
+    """The per-step rows a clip replays hold numbers: a NaN there is the table's, not the policy's."""
+    for column in steps.columns:
+        values = steps[column]
+        if pd.api.types.is_float_dtype(values) and not np.isfinite(values.to_numpy()).all():
+            bad = steps[~np.isfinite(values.to_numpy())].iloc[0]
+            raise ConfigError(f"the steps table holds a non-finite {column} (NaN or inf) at episode "
+                              f"{int(bad.episode)}, step {int(bad.step)}: it is not as slfm deploy wrote it")
+
+
 def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd.DataFrame, meta: dict,
                     state_ids: list[int], rule: str | None, out_dir: Path, prefix: str, opts: VideoOptions,
                     progress: bool = True) -> list[dict[str, Path]]:
@@ -305,6 +340,14 @@ def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: p
     if missing:
         raise ConfigError(f"state(s) {missing[:5]} are not in the table under rule {rule} (it has "
                           f"{len(known)} states)")
+    K = ck.cfg.model.n_handles
+    chosen = of_rule[of_rule.state_id.isin(state_ids)]
+    for column in ("handle_a", "handle_b"):
+        values = pd.to_numeric(chosen[column], errors="coerce")
+        bad = chosen[~values.between(-1, K - 1) | (values != values.round())]
+        if len(bad):
+            raise ConfigError(f"state {int(bad.state_id.iloc[0])}: {column} {bad[column].iloc[0]} is not a branch "
+                              f"of this checkpoint (-1 or a handle 0..{K - 1}); the table does not match it")
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)
     written = []
@@ -317,6 +360,31 @@ def render_branches(ck: Checkpoint, task: Task, evaluation: Evaluation, table: p
     finally:
         close()
         sim.close()
+    return written
+
+
+def record_path(mp4: Path) -> Path:
+    """Where a video's record of its source tables lies: `NAME.json` beside `NAME.mp4`."""
+    return mp4.with_suffix(".json")
+
+
+def record_sources(written: list[dict[str, Path]], sources: list[Path]) -> list[dict[str, Path]]:
+    """Write beside each video the digests of the tables it was rendered from (atomically), so that a report
+    shows it only while those tables are the ones in its folders."""
+    import json
+
+    from slfm_cli.core.tables import atomic_path, table_digest
+
+    record = json.dumps({"rendered_from": {p.name: table_digest(p) for p in sources}}, sort_keys=True)
+    for files in written:
+        target = record_path(files["mp4"])
+        tmp = atomic_path(target)
+        try:
+            tmp.write_text(record)
+            os.replace(tmp, target)
+        finally:
+            tmp.unlink(missing_ok=True)
+        files["record"] = target
     return written
 
 
@@ -393,6 +461,20 @@ def control_track(ck: Checkpoint, task: Task, row, control_meta: dict, sim) -> T
                  f"stream {int(row.path_episode)}")
 
 
+def _check_schedule(ck: Checkpoint, row) -> None:
+    """A control row's schedule as this checkpoint can follow it: whole handles in [-1, K), one per slot."""
+    from .control import row_plans
+
+    K = ck.cfg.model.n_handles
+    try:
+        handles = row_plans(row).handles
+    except (ValueError, TypeError):
+        handles = None
+    if handles is None or ((handles < -1) | (handles >= K)).any():
+        raise ConfigError(f"target {row.target}: schedule {row.schedule!r} is not a schedule of this checkpoint's "
+                          f"handles (one digit 0..{K - 1} per slot); the table does not match it")
+
+
 def render_control(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd.DataFrame, meta: dict,
                    targets: list[str] | None, out_dir: Path, prefix: str, opts: VideoOptions,
                    progress: bool = True) -> list[dict[str, Path]]:
@@ -401,6 +483,11 @@ def render_control(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd
     if meta.get("ppo") is not None:
         raise ConfigError("a PPO selector's rollouts depend on its network, which the table does not store: "
                           "render the exhaustive or CEM tables")
+    if targets is not None and task.outcome_labels:
+        unknown = [x for x in targets if x not in task.outcome_labels]
+        if unknown:
+            raise ConfigError(f"--targets: {', '.join(unknown[:5])} is not a {task.outcome_name} of {task.name} "
+                              f"(e.g. {', '.join(task.outcome_labels[:3])})")
     reached = table[table.path_episode >= 0]
     chosen = reached if targets is None else reached[reached.target.isin(targets)]
     if targets is not None and len(chosen) < len(targets):
@@ -409,6 +496,8 @@ def render_control(ck: Checkpoint, task: Task, evaluation: Evaluation, table: pd
                           "to show)")
     if chosen.empty:
         raise ConfigError("no target was reached on a held-out stream: no rollout to show")
+    for row in chosen.itertuples():
+        _check_schedule(ck, row)
     sim = evaluation.make()
     draw, close = scene_of(task, sim, opts)
     written = []
@@ -438,10 +527,11 @@ def render_crossing(paths: pd.DataFrame, out_dir: Path, prefix: str, opts: Video
 
     if paths.empty:
         raise ConfigError("the paths table has no rows (deploy with --paths > 0)")
+    n_steps = int(paths.step.max())
+    check_frames((n_steps + 1) * CROSSING_HOLD, f"a crossing flow of {n_steps} Euler steps")
     groups = list(paths.groupby(["state", "kind"], sort=True))
     side = min(opts.width, opts.height)
     scenes = [CrossingScene(g, side, side) for _, g in groups]
-    n_steps = int(paths.step.max())
     steps = [s for s in range(n_steps + 1) for _ in range(CROSSING_HOLD)]
     tracks = [Track(steps, np.zeros((len(steps), 2)), np.zeros(len(steps), dtype=np.int64),
                     f"state {state:g} | {kind} paths" + (" (colour = handle)" if (g.handle >= 0).any() else ""))

@@ -76,6 +76,8 @@ def _disk_full_message(exc: BaseException, params: dict) -> str:
     file = next((e.filename for e in (exc, exc.__cause__, exc.__context__)
                  if isinstance(e, OSError) and e.filename), None)
     given = next((params[name] for name in ("out", "results", "runs") if params.get(name)), None)
+    if given is None and params.get("table"):  # render: the videos go beside the table
+        given = Path(params["table"]).parent / "videos"
     folder = Path(os.fsdecode(file)).parent if file else Path(given) if given else (params.get("dirs") or [Path()])[0]
     try:
         free = f"{_size(shutil.disk_usage(folder).free)} free"
@@ -104,6 +106,8 @@ class _Command(TyperCommand):
                     _fail(f"{_option_name(param)} {_shown(path)} {problem}")
         try:
             return super().invoke(ctx)
+        except typer.Exit:
+            raise  # reported already, in its one line
         except Exception as exc:
             if not _is_disk_full(exc):
                 raise
@@ -127,6 +131,13 @@ MAX_SAMPLES = 100_000  # deploy --samples (crossing), per handle and state
 def _path_text(value):
     """Typer parser of output-folder options: the text as given, so `--out ""` is told apart from `.`."""
     return value
+
+
+def _is_dir(entry: os.DirEntry) -> bool:
+    try:
+        return entry.is_dir()
+    except OSError:  # a symlink loop: not a folder in the way (the command that reads it names it)
+        return False
 
 
 def _output_dir(value, option: str, written: tuple[str, ...] = ("*.parquet",)) -> Path:
@@ -156,7 +167,7 @@ def _output_dir(value, option: str, written: tuple[str, ...] = ("*.parquet",)) -
     except OSError as exc:
         _fail(f"{option} {_shown(path)} is not writable ({exc.strerror or type(exc).__name__})")
     with os.scandir(path) as entries:
-        blocked = sorted(e.name for e in entries if e.is_dir() and any(fnmatch.fnmatch(e.name, p) for p in written))
+        blocked = sorted(e.name for e in entries if any(fnmatch.fnmatch(e.name, p) for p in written) and _is_dir(e))
     if blocked:
         _fail(f"{option} {_shown(path)} holds a folder named {_shown(blocked[0])} where a result file of that "
               "name is written; move it away")
@@ -217,8 +228,9 @@ def _video_after_run(table: Path, checkpoint: Path | None, n: int, data, progres
         first_rule = df.decision_rule.iloc[0]
         ids = ",".join(str(i) for i in sorted(set(df.state_id[df.decision_rule == first_rule]))[:n])
     try:
-        written = _render_table(table, checkpoint, ids, ids, None, None, VideoOptions(), data, progress, targets)
-    except (RenderError, ReproductionError) as exc:
+        written = _render_table(table, checkpoint, ids, ids, None, None, VideoOptions(), data, progress, targets,
+                                option="the tables are written, the video is not: its folder")
+    except (RenderError, ReproductionError, *_known_errors()) as exc:
         _fail(f"the tables are written; rendering their videos failed: {exc}")
     for files in written:
         typer.echo(f"wrote {files['mp4']}")
@@ -464,8 +476,14 @@ def intervene(
         protocol = t.protocol({"decision": decision, "depths": depths, "near": near})
         states = protocol.n_states if states is None else states
         chunk = protocol.chunk if chunk is None else chunk
-        if not (1 <= states <= 100_000 and 1 <= chunk and 0 <= candidates <= 1_000_000):
-            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates in [0, 1000000]")
+        if not (1 <= states <= 100_000 and 1 <= chunk and candidates >= 0):
+            raise ConfigError("--states (<= 100000) and --chunk must be >= 1, --candidates >= 0")
+        searched = candidates or protocol.candidates_per_state * states
+        if searched > MAX_CANDIDATES:
+            raise ConfigError(f"--candidates: {searched} free episodes searched for matched states"
+                              f"{'' if candidates else f' ({protocol.candidates_per_state} per --states)'} is over "
+                              f"the limit of {MAX_CANDIDATES} (they run as one batch, as deploy --episodes); search "
+                              "fewer and run the rest as another intervention with another --seed")
         if entropy_threshold is not None and not 0.0 <= entropy_threshold <= 1.0:
             raise ConfigError("--entropy-threshold must lie in [0, 1]")
         if seed is not None:
@@ -974,6 +992,7 @@ def report(
     typer.echo(text)
 
 
+MAX_CANDIDATES = 100_000  # free episodes one intervention searches for matched states (one batch)
 VIDEO_KINDS = ("episodes", "steps", "interventions", "control", "samples", "paths")  # of a task's tables
 
 
@@ -1020,8 +1039,8 @@ def render(
 
 
 def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out, opts, data, progress,
-                  targets: str = "all"):
-    from protocols.render import check_table_checkpoint, parse_ids, render_branches, render_episodes
+                  targets: str = "all", option: str = "--out"):
+    from protocols.render import check_table_checkpoint, parse_ids, record_sources, render_branches, render_episodes
     from slfm_cli.core.config import ConfigError
     from slfm_cli.core.tables import read_table, table_kind
     from tasks.registry import get_task
@@ -1038,7 +1057,8 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
     if (what in ("samples", "paths")) == t.simulated:
         raise ConfigError(f"{table} is not a table slfm renders (task '{t.name}' writes no {what} table)")
     choose_gl_backend()
-    out_dir = _output_dir(table.parent / "videos" if out is None else out, "--out", written=("*.mp4", "*.png"))
+    out_dir = _output_dir(table.parent / "videos" if out is None else out, option,
+                          written=("*.mp4", "*.png", "*.gif", "*.json"))
     stem = table.name.removesuffix(".parquet")
     if not stem.startswith(f"{kind}-") or stem == f"{kind}-":
         raise ConfigError(f"{table.name}: a {kind} table is named {kind}-TAG.parquet (as slfm wrote it), which names "
@@ -1051,7 +1071,7 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
         if not paths_path.is_file():
             raise ConfigError(f"{paths_path} not found: the video draws the deployment's paths table")
         paths_df, _ = read_table(paths_path)
-        return render_crossing(paths_df, out_dir, f"{t.name}-{tag}", opts, progress)
+        return record_sources(render_crossing(paths_df, out_dir, f"{t.name}-{tag}", opts, progress), [paths_path])
     if what in ("interventions", "control"):
         if checkpoint is None:
             raise ConfigError(f"rendering a {what} table needs --checkpoint (the run that made it)")
@@ -1067,9 +1087,11 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
                 from protocols.render import render_control
 
                 wanted = None if targets.strip() == "all" else [x.strip() for x in targets.split(",") if x.strip()]
-                return render_control(ck, t, evaluation, df, meta, wanted, out_dir, f"control-{tag}", opts, progress)
-            return render_branches(ck, t, evaluation, df, meta["intervene"], parse_ids(states, "--states"), rule,
-                                   out_dir, f"branches-{tag}", opts, progress)
+                return record_sources(render_control(ck, t, evaluation, df, meta, wanted, out_dir, f"control-{tag}",
+                                                     opts, progress), [table])
+            return record_sources(render_branches(ck, t, evaluation, df, meta["intervene"],
+                                                  parse_ids(states, "--states"), rule, out_dir, f"branches-{tag}",
+                                                  opts, progress), [table])
     steps_path = table.with_name(f"{t.name}_steps-{tag}.parquet")
     episodes_path = table.with_name(f"{t.name}_episodes-{tag}.parquet")
     if not steps_path.is_file():
@@ -1083,8 +1105,8 @@ def _render_table(table: Path, checkpoint, episodes: str, states: str, rule, out
 
     cfg = from_dict(meta["config"])
     with t.evaluation(cfg, t.stored_evaluation(meta, episodes_df), data) as evaluation:
-        return render_episodes(t, evaluation, episodes_df, steps_df, execute, ids, out_dir, f"episode-{tag}", opts,
-                               progress)
+        return record_sources(render_episodes(t, evaluation, episodes_df, steps_df, execute, ids, out_dir,
+                                              f"episode-{tag}", opts, progress), [episodes_path, steps_path])
 
 
 def main() -> None:

@@ -11,6 +11,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 from cli_errors import single_error
@@ -283,3 +284,162 @@ def test_sweep_refuses_bad_options_before_any_job(no_sweep, tmp_path, args, need
 def test_control_range_options(tmp_path, args, needles):
     single_error(invoke("control", "--checkpoint", tmp_path / "none", "--out", tmp_path / "o", *args), *needles)
     assert not (tmp_path / "o").exists()
+
+
+# --- render: tables and folders it cannot use, each one error line before any frame -----------------
+
+@pytest.fixture(scope="module")
+def av_run(tmp_path_factory):
+    """A tiny point-mass SL-FM run, deployed (2 episodes) and intervened on (2 states)."""
+    from tiny import train_avoiding
+
+    root = tmp_path_factory.mktemp("render")
+    run = train_avoiding(root, ("slfm",))["slfm"]
+    tables = root / "tables"
+    assert invoke("deploy", "--checkpoint", run, "--out", tables, "--episodes", 2, "--no-progress").exit_code == 0
+    result = invoke("intervene", "--checkpoint", run, "--out", tables, "--states", 2, "--entropy-threshold", 0,
+                    "--no-progress")
+    assert result.exit_code == 0, result.output
+    return run, tables
+
+
+def rewritten(path: Path, target: Path, edit) -> Path:
+    """The table at path with its rows edited, written as slfm writes it (so its digest matches) to target."""
+    from slfm_cli.core.tables import ROWS_DIGEST, read_table, write_table
+
+    df, meta = read_table(path)
+    write_table(edit(df), target, meta["kind"], meta["config"],
+                {k: v for k, v in meta.items() if k not in ("kind", "config", ROWS_DIGEST)})
+    return target
+
+
+def control_table(av_run, tmp_path, schedule: str) -> Path:
+    """A route-control table of the run whose one reached target has `schedule`."""
+    from slfm_cli.core.tables import write_table
+    from tasks.registry import load_checkpoint
+
+    run, _ = av_run
+    df = pd.DataFrame({"method": "slfm", "seed": 0, "target": ["012"], "search": "exhaustive", "slots": 1,
+                       "every": 5, "fit_episodes": 2, "fit_success": 1.0, "test_success": 1.0, "free_success": 0.5,
+                       "schedule": schedule, "path_episode": 1000, "path": [[0.5, -0.28]], "backend": "pointmass",
+                       "l3_radius": 0.025})
+    return write_table(df, tmp_path / "avoiding_control-slfm-s0-t.parquet", "avoiding_control",
+                       load_checkpoint(run).cfg.to_dict(),
+                       {"control": {"every": 5, "seed": 0, "search": "exhaustive"}, "ppo": None})
+
+
+def render(table, *extra):
+    return invoke("render", table, "--no-progress", *extra)
+
+
+def test_render_refuses_a_folder_where_its_gif_goes(av_run, tmp_path):
+    _, tables = av_run
+    (tmp_path / "episode-slfm-s0-e0.gif").mkdir()
+    single_error(render(tables / "avoiding_steps-slfm-s0.parquet", "--out", tmp_path), "--out",
+                 "episode-slfm-s0-e0.gif", "folder")
+
+
+@pytest.mark.parametrize("schedule", ["9", "1x"])
+def test_render_of_a_control_schedule_the_checkpoint_cannot_follow_is_one_error(av_run, tmp_path, schedule):
+    run, _ = av_run
+    single_error(render(control_table(av_run, tmp_path, schedule), "--checkpoint", run, "--out", tmp_path / "v"),
+                 "target 012", f"schedule '{schedule}'", "handles")
+
+
+def test_render_of_a_target_that_is_not_a_route_says_so(av_run, tmp_path):
+    run, _ = av_run
+    line = single_error(render(control_table(av_run, tmp_path, "1"), "--checkpoint", run, "--targets", "999",
+                               "--out", tmp_path / "v"), "999", "not a route")
+    assert "not reached" not in line
+
+
+def test_render_of_branches_of_a_handle_the_checkpoint_lacks_is_one_error(av_run, tmp_path):
+    run, tables = av_run
+    table = rewritten(next(tables.glob("avoiding_interventions-*.parquet")),
+                      tmp_path / "avoiding_interventions-slfm-s0.parquet", lambda df: df.assign(handle_a=77))
+    single_error(render(table, "--checkpoint", run, "--out", tmp_path / "v"), "handle_a 77", "not a branch")
+
+
+# --- errors that named the wrong thing ----------------------------------------------------------------
+
+def test_render_of_a_steps_table_holding_nan_blames_the_table(av_run, tmp_path):
+    _, tables = av_run
+    rewritten(tables / "avoiding_episodes-slfm-s0.parquet", tmp_path / "avoiding_episodes-slfm-s0.parquet",
+              lambda df: df)
+    steps = rewritten(tables / "avoiding_steps-slfm-s0.parquet", tmp_path / "avoiding_steps-slfm-s0.parquet",
+                      lambda df: df.assign(des_x=np.where(df.step == 3, np.nan, df.des_x)))
+    line = single_error(render(steps, "--out", tmp_path / "v"), "steps table holds a non-finite des_x",
+                        "episode 0, step 3")
+    assert "policy" not in line
+
+
+def test_render_on_a_full_disk_names_the_video_folder(av_run, tmp_path, monkeypatch):
+    def full(*args, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr("protocols.render.render_episodes", full)
+    _, tables = av_run
+    line = single_error(render(tables / "avoiding_steps-slfm-s0.parquet"), "no space left",
+                        str(tables / "videos"))
+    assert "device of . " not in line
+
+
+def test_deploy_video_onto_a_folder_where_the_mp4_goes_says_the_tables_were_written(av_run, tmp_path):
+    run, _ = av_run
+    (tmp_path / "videos" / "episode-slfm-s0-e0.mp4").mkdir(parents=True)
+    line = single_error(invoke("deploy", "--checkpoint", run, "--out", tmp_path, "--episodes", 2, "--video", 1,
+                               "--no-progress"), "the tables are written, the video is not",
+                        "episode-slfm-s0-e0.mp4")
+    assert "--out" not in line
+    assert (tmp_path / "avoiding_episodes-slfm-s0.parquet").is_file()
+
+
+def test_deploy_of_a_simulated_task_on_a_full_disk_is_one_error_line(av_run, tmp_path, full_disk):
+    run, _ = av_run
+    single_error(invoke("deploy", "--checkpoint", run, "--out", tmp_path / "o", "--episodes", 2, "--no-progress"),
+                 "No space left on device", str(tmp_path / "o"))
+
+
+# --- memory and time: bounded up front, one line stating the limit and how to split the work ------------
+
+def test_a_control_search_of_too_many_rollout_steps_is_refused_before_any_rollout(av_run, tmp_path, monkeypatch):
+    monkeypatch.setattr("protocols.control.rollout_schedules", lambda *a, **k: pytest.fail("a rollout ran"))
+    run, _ = av_run
+    single_error(invoke("control", "--checkpoint", run, "--out", tmp_path / "o", "--slots", 6, "--every", 1,
+                        "--fit-episodes", "0-999"), "4^6 schedules on 1000 fit episodes", "limit",
+                 "fewer --fit-episodes")
+
+
+def test_intervene_refuses_more_candidates_than_one_batch_holds(av_run, tmp_path, monkeypatch):
+    monkeypatch.setattr("protocols.intervene.intervene", lambda *a, **k: pytest.fail("the search ran"))
+    run, _ = av_run
+    single_error(invoke("intervene", "--checkpoint", run, "--out", tmp_path / "o", "--candidates", 1_000_000),
+                 "--candidates", "1000000", "limit of 100000", "another --seed")
+    single_error(invoke("intervene", "--checkpoint", run, "--out", tmp_path / "o", "--states", 100_000),
+                 "400000", "4 per --states")
+
+
+def test_a_crossing_paths_table_of_100000_steps_is_refused_before_drawing(crossing_ck, tmp_path):
+    out = tmp_path / "res"
+    assert invoke("deploy", "--checkpoint", crossing_ck, "--out", out, "--samples", 8).exit_code == 0
+    paths = next(out.glob("crossing_paths-*.parquet"))
+    rewritten(paths, paths, lambda df: df.assign(step=np.where(df.index == 0, 100_000, df.step)))
+    single_error(invoke("render", next(out.glob("crossing_samples-*.parquet")), "--no-progress"),
+                 "100000 Euler steps", "500005 frames", "limit of 10000")
+
+
+def test_videos_stream_their_frames_and_bound_what_the_gif_holds(tmp_path):
+    from protocols import video
+
+    frames = [np.full((64, 96, 3), 20 * i, dtype=np.uint8) for i in range(5)]
+    with video.VideoWriter(tmp_path / "a.mp4", 10, len(frames), tmp_path / "a.gif") as writer:
+        for frame in frames:
+            writer.append(frame)
+        assert len(writer.picked) == 3 and writer.picked[0].size == (48, 32)  # GIF frames only, at half size
+    assert len(video.read_mp4(tmp_path / "a.mp4")) == 5
+    assert (tmp_path / "a.gif").read_bytes() == video.write_gif(frames, tmp_path / "b.gif", 10).read_bytes()
+    big = np.zeros((1080 * 2 + 40, 1920 * 2, 3), dtype=np.uint8)  # four 1920x1080 branch panels
+    with pytest.raises(config.ConfigError, match=r"limit of 512 MiB: render with --no-gif"):
+        with video.VideoWriter(tmp_path / "c.mp4", 10, 250, tmp_path / "c.gif") as writer:
+            writer.append(big)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.gif", "a.mp4", "b.gif"]  # nothing half-written

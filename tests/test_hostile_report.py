@@ -2,17 +2,20 @@
 tables that lost their slfm metadata, wrong dtypes, per-step tables of another deployment, and
 tables of one report row trained with different settings."""
 
+import json
 import os
 import shutil
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 from cli_errors import single_error
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
-from slfm_cli.core.tables import read_table, write_table
+from slfm_cli.core.tables import ROWS_DIGEST, read_table, write_table
 
 runner = CliRunner()
 CONFIG = {"task": "avoiding", "method": "fm", "seed": 0, "data": {"execute_steps": 4},
@@ -209,3 +212,114 @@ def test_tables_of_one_row_with_other_settings_are_refused(tmp_path):
     deployment(d, 1, config={**CONFIG, "seed": 1, "data": {"execute_steps": 4, "n_demos": 12}})
     single_error(report(d), "avoiding_episodes-fm-s0.parquet", "avoiding_episodes-fm-s1.parquet",
                  "data.n_demos", "different settings")
+
+
+# --- the rows a table was written with, checked on read; what the report did not read, named ---------
+
+def _edit_rows(path, edit):
+    table = pq.read_table(path)
+    df = edit(table.to_pandas())
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False).replace_schema_metadata(table.schema.metadata),
+                   path)  # the slfm metadata kept, digest included
+
+
+def test_rows_edited_after_writing_are_refused(results):
+    path = results / "avoiding_episodes-fm-s0.parquet"
+    _edit_rows(path, lambda df: df.assign(success=True))
+    single_error(report(results), str(path), "rows do not match their recorded digest (edited?)")
+
+
+def test_a_table_without_a_recorded_digest_is_read_as_before(results):
+    path = results / "avoiding_episodes-fm-s0.parquet"
+    df, meta = read_table(path)
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    older = {k: v for k, v in meta.items() if k != ROWS_DIGEST}  # as tables written before digests
+    pq.write_table(table.replace_schema_metadata({b"slfm": json.dumps(older).encode()}), path)
+    result = report(results)
+    assert result.exit_code == 0, result.output
+    assert "| FM | 2 x 16 | 0.125 ± 0.000 |" in result.output
+
+
+def test_the_report_names_the_parquet_files_it_did_not_read(results):
+    sub = results / "seed2"
+    deployment(sub, 2)
+    pd.DataFrame({"a": [1]}).to_parquet(results / "notes.parquet")
+    (results / ".intervene-t").mkdir()  # slfm's own hidden folders (parts, pending writes) are not listed
+    shutil.copy(results / "avoiding_episodes-fm-s0.parquet", results / ".intervene-t" / "part-0000.parquet")
+    assert report(results).exit_code == 0
+    lines = [line for line in (results / "report.md").read_text().splitlines() if line.startswith("**Not read:**")]
+    assert lines == ["**Not read:** `notes.parquet` (not an slfm table); `seed2/` (a subfolder holding 2 Parquet "
+                     "files; name it to report it)."]
+    assert report(results, sub, out=results).exit_code == 0
+    assert "`seed2/`" not in (results / "report.md").read_text()
+
+
+# --- videos: shown only while the tables they were rendered from are the folder's --------------------
+
+def _video(folder, name, sources):
+    """What `slfm render` leaves for one clip (stand-in bytes: the report only links them) and its record."""
+    from protocols.render import record_sources
+
+    videos = folder / "videos"
+    videos.mkdir(exist_ok=True)
+    files = {"mp4": videos / f"{name}.mp4", "poster": videos / f"{name}.png"}
+    for path in files.values():
+        path.write_bytes(b"frames")
+    record_sources([files], sources)
+
+
+def _videos_part(text):
+    return text.split("## Videos", 1)[1].split("\n## ", 1)[0] if "## Videos" in text else ""
+
+
+def test_videos_of_a_redeployed_table_are_not_shown_and_control_clips_are_labelled(results):
+    ep, st = results / "avoiding_episodes-fm-s0.parquet", results / "avoiding_steps-fm-s0.parquet"
+    _video(results, "episode-fm-s0-e1", [ep, st])
+    _video(results, "control-fm-s0-012", [results / "avoiding_interventions-fm-s0.parquet"])
+    assert not list((results / "videos").glob(".*"))  # records written atomically, no temporary left
+    assert report(results).exit_code == 0
+    shown = _videos_part((results / "report.md").read_text())
+    assert "**episode-fm-s0-e1** (free episode)" in shown and "**control-fm-s0-012** (route control)" in shown
+    deployment(results, 0, n=12)  # redeployed: the clip's episode table is another one now
+    assert report(results).exit_code == 0
+    shown = _videos_part((results / "report.md").read_text())
+    assert "**episode-fm-s0-e1**" not in shown and "**control-fm-s0-012**" in shown
+    assert "Not shown: 1 video(s) rendered from tables that are no longer the ones in these folders" in shown
+
+
+def test_a_video_without_a_record_is_shown_as_before_and_a_link_loop_is_named(results):
+    videos = results / "videos"
+    videos.mkdir()
+    (videos / "episode-fm-s1-e0.mp4").write_bytes(b"frames")  # rendered before records were written
+    os.symlink(videos / "loop.mp4", videos / "loop.mp4")
+    result = report(results)
+    assert result.exit_code == 0, result.output
+    shown = _videos_part((results / "report.md").read_text())
+    assert "**episode-fm-s1-e0** (free episode)" in shown and "Not shown: `loop.mp4` (not a regular file)" in shown
+
+
+# --- inputs that raised a traceback ----------------------------------------------------------------
+
+def test_episodes_tables_with_and_without_handles_are_one_error(results):
+    with_handles = episodes(2).assign(handles=[np.zeros(20, dtype=np.int16)] * 16)
+    write_table(with_handles, results / "avoiding_episodes-fm-s2.parquet", "avoiding_episodes", {**CONFIG, "seed": 2},
+                {"checkpoint": "runs/fm-s2", "eval_seed": 2, "backend": "pointmass", "l3_radius": 0.025})
+    single_error(report(results), "avoiding_episodes-fm-s0.parquet", "lacks the 'handles' column")
+
+
+def test_a_symlink_loop_of_tables_is_one_error_naming_it(results):
+    os.symlink(results / "b.parquet", results / "a.parquet")
+    os.symlink(results / "a.parquet", results / "b.parquet")
+    single_error(report(results), "a.parquet", "a symlink loop")
+
+
+def test_a_report_over_more_tables_than_it_reads_in_reasonable_time_is_refused_up_front(tmp_path, monkeypatch):
+    from slfm_cli.report import loading
+
+    monkeypatch.setattr(loading, "MAX_TABLES", 20)  # stands for 2000: the rule, not the files, is tested
+    monkeypatch.setattr(loading, "read_table", lambda *a, **k: pytest.fail("a table was read"))
+    d = tmp_path / "many"
+    d.mkdir()
+    for seed in range(21):
+        pd.DataFrame({"a": [1, 2]}).to_parquet(d / f"t{seed}.parquet")
+    single_error(report(d), "21 Parquet files", "limit of 20", "fewer folders")

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import hashlib
 import json
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +40,7 @@ def _slfm_name() -> re.Pattern:
     return re.compile(rf"({'|'.join(slfm_kinds())})-.+-s\d+(-.*)?\.parquet")
 
 
+@functools.cache  # cleared by every collect_inputs: the registry is read once per report, not once per table
 def table_schema(kind: str) -> TableSchema | None:
     """The schema the writer of a kind declares (protocols/deploy, intervene, control, sources; a sampling task's
     own), None for a kind the report reads no columns of."""
@@ -91,7 +94,29 @@ class _Table:
     keys: pd.DataFrame  # ROW_KEYS (plus labels) of every row; eval_seed from the metadata where no column
 
 
+@dataclass
+class Inputs:
+    """What `collect_inputs` read: the tables by kind, and what the report must say about its files."""
+
+    tables: dict[str, pd.DataFrame]
+    flagged: list[tuple[Path, int, int]]  # (table, episodes with far actions, unstable episodes)
+    unread: list[tuple[Path, str]]  # Parquet files (or subfolders holding some) that were not read, and why
+    paths: list[Path]  # the tables read
+
+
 def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
+    """All slfm tables under `dirs`, concatenated by kind (`collect_inputs`)."""
+    return collect_inputs(dirs).tables
+
+
+def _flags(df: pd.DataFrame) -> tuple[int, int]:
+    """(episodes with far actions, unstable episodes) of a table: 0 for tables made before those columns."""
+    far = int((pd.to_numeric(df["far_actions"], errors="coerce") > 0).sum()) if "far_actions" in df else 0
+    unstable = int((df["unstable"] == True).sum()) if "unstable" in df else 0  # noqa: E712 (a column, not a bool)
+    return far, unstable
+
+
+def collect_inputs(dirs: list[Path]) -> Inputs:
     """All slfm tables under `dirs`, concatenated by kind.
 
     Training logs and readable Parquet files that are neither named nor stamped as slfm tables are
@@ -101,7 +126,11 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
     trained with different settings are each a TableError naming the file(s), so a report never
     silently covers fewer or more runs than the folders hold. A folder named twice is read once.
     """
+    table_schema.cache_clear()
+    _check_table_count(dirs)
     found: dict[str, list[_Table]] = {}
+    flagged: list[tuple[Path, int, int]] = []
+    unread: list[tuple[Path, str]] = []
     seen: set[Path] = set()
     for d in dirs:
         if not d.exists():
@@ -111,15 +140,19 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
         seen.add(d.resolve())
         for path in sorted(d.glob("*.parquet")):
             kind = _kind_or_fail(path)
+            if kind is None:
+                unread.append((path, "not an slfm table"))
             if kind is None or kind == "train_log":
                 continue
             try:
-                df, meta = read_table(path)
+                df, meta = read_table(path, check_rows=True)
             except TableError as exc:
                 raise TableError(f"report: {_first_line(exc)}") from None
             except pa.ArrowException as exc:
                 raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
             _check_columns(path, kind, df)
+            if any(_flags(df)):
+                flagged.append((path, *_flags(df)))
             task_name = kind.rpartition("_")[0]
             if task_name == "avoiding":
                 df = _label_avoiding_rows(df, meta, path)
@@ -139,11 +172,50 @@ def collect(dirs: list[Path]) -> dict[str, pd.DataFrame]:
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
     for kind, tables in found.items():
+        _check_same_columns(kind, tables, ("handles",))
         _check_unique(kind, tables)
         _check_one_setting_per_row(kind, tables)
         if kind in STEPS_OF:
             _check_same_deployment(tables, found.get(STEPS_OF[kind], []))
-    return {k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}
+    below: dict[Path, int] = {}
+    for path in _in_subfolders(dirs, seen):
+        below[path.parent] = below.get(path.parent, 0) + 1
+    unread += [(folder, f"a subfolder holding {n} Parquet file{'s' * (n > 1)}; name it to report it")
+               for folder, n in below.items()]
+    return Inputs({k: pd.concat([t.df for t in v], ignore_index=True) for k, v in found.items()}, flagged,
+                  unread, [t.path for v in found.values() for t in v])
+
+
+MAX_TABLES = 2000  # Parquet files one report reads (each costs tens of ms to check and label)
+
+
+def _check_table_count(dirs: list[Path]) -> None:
+    n = sum(1 for d in dict.fromkeys(d.resolve() for d in dirs if d.is_dir()) for _ in d.glob("*.parquet"))
+    if n > MAX_TABLES:
+        raise TableError(f"report: the folders hold {n} Parquet files, over the limit of {MAX_TABLES} per report; "
+                         "report fewer folders at a time (e.g. one per method or setting)")
+
+
+def _in_subfolders(dirs: list[Path], read: set[Path]) -> list[Path]:
+    """The Parquet files below the folders, in subfolders none of which was named itself (hidden ones, slfm's
+    pending writes and intervention parts, left out)."""
+    out = []
+    for d in dict.fromkeys(d.resolve() for d in dirs):
+        for path in sorted(d.rglob("*.parquet")):
+            parts = path.relative_to(d).parts[:-1]
+            if parts and not any(p.startswith(".") for p in parts) and path.parent.resolve() not in read:
+                out.append(path)
+    return out
+
+
+def _check_same_columns(kind: str, tables: list[_Table], columns: tuple[str, ...]) -> None:
+    """Columns that some tables of a kind hold must be in all of them: pooled, the others' rows would read as
+    missing values (the handle/route MI reads `handles` of every row)."""
+    for column in columns:
+        lacking = [t.path for t in tables if column not in t.df.columns]
+        if lacking and len(lacking) < len(tables):
+            raise TableError(f"report: {lacking[0]} lacks the '{column}' column that other {kind} tables hold; "
+                             "redeploy it (or report it apart)")
 
 
 def _check_columns(path: Path, kind: str, df: pd.DataFrame) -> None:
@@ -292,6 +364,14 @@ def _first_line(exc: Exception) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
+def _loops(path: Path) -> bool:
+    try:
+        os.stat(path)
+    except OSError as exc:
+        return exc.errno == errno.ELOOP
+    return False
+
+
 def _kind_or_fail(path: Path) -> str | None:
     """The slfm kind of the Parquet file at path, None for a readable Parquet file that is not ours.
 
@@ -299,7 +379,7 @@ def _kind_or_fail(path: Path) -> str | None:
     one rewritten without it, or stamped as another kind, would otherwise vanish from the report.
     """
     if not path.is_file():
-        what = ("a dangling link" if path.is_symlink() and not path.exists()
+        what = ("a symlink loop" if _loops(path) else "a dangling link" if path.is_symlink() and not path.exists()
                 else "a folder" if path.is_dir() else "not a regular file")
         raise TableError(f"report: cannot read {path}: {what}")
     try:
