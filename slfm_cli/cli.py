@@ -577,9 +577,9 @@ def replay(
 
         if (setpoints is None) == (not demos):
             raise ConfigError("give exactly one of --setpoints FILE.parquet and --demos")
-        replaying = get_task(task)
+        run = get_task(task).replay(setpoints, {"backend": backend, "l3_radius": l3_radius}, data)
         out = _output_dir(out, "--out")
-        result = replaying.replay(setpoints, {"backend": backend, "l3_radius": l3_radius}, data)
+        result = run()
         write_table(result.steps, out / f"replay_steps-{result.tag}.parquet", "replay_steps", None, result.meta)
         write_table(result.episodes, out / f"replay_episodes-{result.tag}.parquet", "replay_episodes", None,
                     result.meta)

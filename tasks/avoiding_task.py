@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -120,7 +121,8 @@ class AvoidingTask(Task):
         return {"backend": str(first("backend")), "l3_radius": float(first("l3_radius")),
                 "allow_backend_change": True}
 
-    def replay(self, sequences: Path | None, options: dict[str, Any], data_root: Path | None) -> Replay:
+    def replay(self, sequences: Path | None, options: dict[str, Any],
+               data_root: Path | None) -> Callable[[], Replay]:
         """Commanded-position sequences (the demonstrations' recorded setpoints, or a user's table of columns
         episode, step, des_x, des_y) sent from reset on a backend (`backend`: d3il | pointmass | auto, d3il when
         its model files are found; `l3_radius`), all in one batch."""
@@ -146,16 +148,24 @@ class AvoidingTask(Task):
             if sequences is None:
                 loaded = load_avoiding_demos(avoiding_data_dir(data_root))
                 names, commanded, source = [d.name for d in loaded], [d.commanded for d in loaded], "demos"
-            steps, episodes_df = replay(physics, commanded)
-        finally:
+        except BaseException:
             physics.close()
-        episodes_df.insert(1, "name", names)
-        meta = {"backend": backend, "l3_radius": radius, "source": str(sequences) if sequences else "demos"}
-        summary = (f"replayed {len(episodes_df)} sequences on {backend}: success {episodes_df.success.mean():.3f}, "
-                   f"collisions {int(episodes_df.collision.sum())}"
-                   + (f", unstable {int(episodes_df.unstable.sum())} (the simulator found a step unstable: failed)"
-                      if episodes_df.unstable.any() else ""))
-        return Replay(steps, episodes_df, meta, f"{source}-{backend}-r{radius:g}", summary)
+            raise
+
+        def run() -> Replay:
+            try:
+                steps, episodes_df = replay(physics, commanded)
+            finally:
+                physics.close()
+            episodes_df.insert(1, "name", names)
+            meta = {"backend": backend, "l3_radius": radius, "source": str(sequences) if sequences else "demos"}
+            summary = (f"replayed {len(episodes_df)} sequences on {backend}: success "
+                       f"{episodes_df.success.mean():.3f}, collisions {int(episodes_df.collision.sum())}"
+                       + (f", unstable {int(episodes_df.unstable.sum())} (the simulator found a step unstable: "
+                          "failed)" if episodes_df.unstable.any() else ""))
+            return Replay(steps, episodes_df, meta, f"{source}-{backend}-r{radius:g}", summary)
+
+        return run
 
     def on_physics(self, physics, tag: str = "", owned: bool = False) -> Evaluation:
         """The evaluation on a backend's physics (closed with the evaluation when `owned`)."""

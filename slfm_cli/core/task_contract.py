@@ -286,11 +286,14 @@ class Task:
         raise NotImplementedError
 
     # -- open-loop replay (`slfm replay`) -----------------------------------------------------------
-    def replay(self, sequences: Path | None, options: dict[str, Any], data_root: Path | None) -> Replay:
+    def replay(self, sequences: Path | None, options: dict[str, Any],
+               data_root: Path | None) -> Callable[[], Replay]:
         """Recorded command sequences run open-loop from reset through the task's simulator, to check it
         against the one the demonstrations were recorded on: the demonstrations' own (`sequences` None) or a
-        user's table. Default: refused, for a task whose demonstrations do not start from states its simulator
-        resets to (a replay from another start checks nothing)."""
+        user's table. Checks its inputs and builds the simulator, then returns the run itself, which the
+        command calls once its output folder is known to be usable (bad input makes no folder). Default:
+        refused, for a task whose demonstrations do not start from states its simulator resets to (a replay
+        from another start checks nothing)."""
         raise ConfigError(f"task '{self.name}' has no open-loop replay: its demonstrations do not start from "
                           "states its simulator resets to")
 
