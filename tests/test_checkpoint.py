@@ -266,7 +266,7 @@ def test_recover_rolls_a_committed_write_forward_and_a_pending_one_back(tmp_path
     assert (tmp_path / checkpoint.MODEL_FILE).read_bytes() == old + b"new"
 
 
-# --- issue #13: metadata of the wrong structure, impossible sizes, weights that do not fit ---------
+# --- metadata of the wrong structure, impossible sizes, weights that do not fit ---------
 
 def _stored(path):
     from safetensors import safe_open

@@ -190,7 +190,7 @@ def test_avoiding_backend_resolution(tmp_path):
         build(task="avoiding", task_defaults=task.defaults(), overrides={"env": {"l3_radius": 0.04}})
 
 
-# --- issue #13: seeds, size bounds, non-finite values, option precedence, unreadable files ----------
+# --- seeds, size bounds, non-finite values, option precedence, unreadable files ----------
 
 def _avoiding(**kw):
     from tasks.avoiding_task import AvoidingTask

@@ -1,4 +1,4 @@
-"""Hostile inputs to the CLI: numeric config values out of any sane range, models too large to train,
+"""Inputs the CLI refuses: numeric config values out of any sane range, models too large to train,
 unusable paths (over-long components, non-UTF-8 names, a folder where an output file goes), a full disk
 while writing, and sweep/control options refused only late or not at all. Each is one `error:` line,
 before any work where the input says so, and leaves no half-written file."""

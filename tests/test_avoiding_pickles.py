@@ -1,4 +1,4 @@
-"""D3IL pickle loading is bounded before anything is allocated (issue #13).
+"""D3IL pickle loading is bounded before anything is allocated.
 
 Every attack here is small enough that the unbounded loader survives it too (it then fails
 these tests by loading what it should refuse, not by exhausting the machine).

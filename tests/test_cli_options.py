@@ -1,4 +1,4 @@
-"""CLI reliability (issue #13): no stale table of a deployment's own tag, explicit options beat a
+"""CLI options: no stale table of a deployment's own tag, explicit options beat a
 TOML file, seeds and sizes range-checked up front, output folders checked before the work, bad
 checkpoint metadata and unreadable --config files refused with one line."""
 

@@ -1,4 +1,4 @@
-"""Reliability of `slfm intervene`'s resumable parts (issue #13): parts carry the run identity and
+"""`slfm intervene`'s resumable parts: parts carry the run identity and
 are never reused by a run with other arguments, two runs on one parts folder are locked against
 each other (a dead run's lock never blocks), and a failed search leaves nothing that refuses the
 next run."""

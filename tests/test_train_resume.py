@@ -1,4 +1,4 @@
-"""Training reliability (issue #13): --resume refuses what it cannot continue, and a checkpoint
+"""Training resumes: --resume refuses what it cannot continue, and a checkpoint
 write killed at any instant leaves a folder that --resume turns into the uninterrupted run."""
 
 import json

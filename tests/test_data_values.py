@@ -1,4 +1,4 @@
-"""Values that load but are wrong (issue #13): complex or absurdly large demonstration data, a
+"""Values that load but are wrong: complex or absurdly large demonstration data, a
 normaliser that would overflow, non-finite weights, non-finite setpoints. Each is refused with one
 line before any garbage is computed or any file is written."""
 

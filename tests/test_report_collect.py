@@ -1,4 +1,4 @@
-"""`slfm report` never silently reports fewer tables than its folders hold (issue #13)."""
+"""`slfm report` never silently reports fewer tables than its folders hold."""
 
 import os
 

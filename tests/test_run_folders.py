@@ -1,4 +1,4 @@
-"""What a hostile test battery found in training, deployment, sweeps and the protocol's parts: stale sweep
+"""Run folders and the files in them, through training, deployment, sweeps and the protocol's parts: stale sweep
 tables, a deployment killed while writing, two trainings on one folder, cut parts, files swapped in from
 another run, a checkpoint header naming another task, the wrong file passed as a checkpoint, and a resume
 asked for fewer epochs than the run holds."""
