@@ -410,7 +410,8 @@ def parse_ids(text: str, option: str) -> list[int]:
 
 
 def check_table_checkpoint(ck: Checkpoint, meta: dict, table: Path) -> None:
-    """Refuse to re-simulate a table's branches with a checkpoint of another run."""
+    """Refuse to re-simulate a table's branches with a checkpoint of another run: another config, or (tables
+    that record it) other weights."""
     import json
 
     stored = meta.get("config")
@@ -421,6 +422,10 @@ def check_table_checkpoint(ck: Checkpoint, meta: dict, table: Path) -> None:
         keys = changed_keys(stored, mine) if isinstance(stored, dict) else []
         raise ConfigError(f"the checkpoint is not the run that made {table} (its config differs at "
                           f"{', '.join(keys[:4]) or 'some key'})")
+    recorded, weights = meta.get("checkpoint_sha256"), getattr(ck, "sha256", None)
+    if isinstance(recorded, str) and weights is not None and recorded != weights:
+        raise ConfigError(f"the checkpoint is not the one that made {table}: its weights differ from the ones "
+                          "the table records (another training of the same config?)")
 
 
 # --- route control -------------------------------------------------------------------------------

@@ -126,10 +126,10 @@ class AvoidingTask(Task):
         """Commanded-position sequences (the demonstrations' recorded setpoints, or a user's table of columns
         episode, step, des_x, des_y) sent from reset on a backend (`backend`: d3il | pointmass | auto, d3il when
         its model files are found; `l3_radius`), all in one batch."""
-        from protocols.replay import read_setpoints, replay, setpoints_from_table
         from slfm_cli.core.config import BACKENDS, L3_RADII
         from tasks.avoiding import make_physics
         from tasks.avoiding_data import load_avoiding_demos
+        from tasks.avoiding_replay import read_setpoints, replay, setpoints_from_table
         from tasks.data_root import avoiding_data_dir, d3il_models_dir
 
         refuse_options(self.name, options, ("backend", "l3_radius"))

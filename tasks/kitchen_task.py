@@ -82,7 +82,7 @@ class KitchenTask(Task):
         return {**super().smallest_run(folder), "data": {"source": "scripted", "n_demos": 2}}
 
     def smallest_evaluation(self) -> dict[str, Any]:
-        return {"max_steps": 48}
+        return {"max_steps": 24}  # three policy calls: the decision call and a window of two
 
     def resolve(self, cfg: RunConfig, data_root: Path | None) -> RunConfig:
         from tasks.kitchen_data import dataset_id

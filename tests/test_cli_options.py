@@ -263,7 +263,7 @@ COMMANDS = {
     "intervene": (lambda cks, tmp, out: ["intervene", "--checkpoint", cks["avoiding"], "--out", out,
                                          "--no-progress"], "--out", "protocols.intervene.intervene"),
     "replay": (lambda cks, tmp, out: ["replay", "--setpoints", _setpoints(tmp), "--backend", "pointmass",
-                                      "--out", out], "--out", "protocols.replay.replay"),
+                                      "--out", out], "--out", "tasks.avoiding_replay.replay"),
     "report": (lambda cks, tmp, out: ["report", tmp, "--out", out], "--out", "slfm_cli.report.build_report"),
     "sweep runs": (lambda cks, tmp, out: ["sweep", "--runs", out, "--results", tmp / "results"], "--runs",
                    "slfm_cli.sweep.sweep"),

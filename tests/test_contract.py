@@ -10,6 +10,7 @@ from protocols.rollout import HANDLE, NOISE, Rollouts, RolloutState, StepLog
 from slfm_cli.core import checkpoint, rng
 from slfm_cli.core.config import RunConfig, build
 from slfm_cli.core.methods import BUILTIN_METHODS
+from slfm_cli.core.task_contract import Task
 from slfm_cli.core.train import train
 from tasks.avoiding import AvoidingEnv, route_string
 from tasks.avoiding_pointmass import PointMassPhysics
@@ -30,7 +31,8 @@ def test_registry_is_complete():
     for name in task_names():
         task = get_task(name)
         assert task.name == name
-        assert task.obs_dim >= 1 and task.act_dim >= 1
+        if type(task).configure is Task.configure:  # sizes of its own, not a run config's (the gym task's)
+            assert task.obs_dim >= 1 and task.act_dim >= 1
 
 
 @pytest.mark.parametrize("method", BUILTIN_METHODS)

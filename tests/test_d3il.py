@@ -14,11 +14,11 @@ import pytest
 from cli_errors import single_error
 from typer.testing import CliRunner
 
-from protocols.replay import replay
 from slfm_cli.cli import app
 from tasks.avoiding import make_physics
 from tasks.avoiding_d3il import INIT_QPOS, MODEL_FILES, ModelFilesError, read_model_files
 from tasks.avoiding_data import load_avoiding_demos
+from tasks.avoiding_replay import replay
 from tasks.d3il_ik import tool_pose
 from tasks.data_root import avoiding_data_dir, d3il_models_dir, resolve_data_root
 

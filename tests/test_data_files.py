@@ -1,7 +1,7 @@
 """Damaged or hostile data files are refused with one clear error, fast and before allocating.
 
 The PushT zarr store (tasks/pusht_data.py), D3IL's model files (tasks/avoiding_d3il.py) and
-replay's setpoint tables (protocols/replay.py). Damaged stores are small copies of the real one
+replay's setpoint tables (tasks/avoiding_replay.py). Damaged stores are small copies of the real one
 under tmp_path; sparse files and device links cost no memory unless a loader reads them whole.
 """
 

@@ -155,6 +155,19 @@ def test_a_checkpoint_of_another_run_is_refused(runs, tmp_path):
     assert not list((tmp_path / "v").glob("*.mp4"))
 
 
+def test_a_checkpoint_of_the_same_config_with_other_weights_is_refused(runs, tmp_path):
+    ck, tables = runs["slfm"]
+    table = next(tables.glob("avoiding_interventions-*.parquet"))
+    df, meta = read_table(table)
+    assert isinstance(meta["checkpoint_sha256"], str)  # the table records the weights it came from
+    forged = tmp_path / table.name
+    write_table(df, forged, meta["kind"], meta["config"], {"intervene": meta["intervene"],
+                                                           "checkpoint_sha256": "0" * 64})
+    result = runner.invoke(app, ["render", str(forged), "--checkpoint", str(ck), "--out", str(tmp_path / "v")])
+    single_error(result, "not the one that made", "its weights differ")
+    assert not list((tmp_path / "v").glob("*.mp4"))
+
+
 def test_a_table_the_checkpoint_does_not_reproduce_is_refused(runs, tmp_path):
     ck, tables = runs["slfm"]
     table = next(tables.glob("avoiding_interventions-*.parquet"))

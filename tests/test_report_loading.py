@@ -15,7 +15,7 @@ from cli_errors import single_error
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
-from slfm_cli.core.tables import ROWS_DIGEST, read_table, write_table
+from slfm_cli.core.tables import META_DIGEST, ROWS_DIGEST, read_table, write_table
 
 runner = CliRunner()
 CONFIG = {"task": "avoiding", "method": "fm", "seed": 0, "data": {"execute_steps": 4},
@@ -229,11 +229,20 @@ def test_rows_edited_after_writing_are_refused(results):
     single_error(report(results), str(path), "rows do not match their recorded digest (edited?)")
 
 
+def test_metadata_edited_after_writing_is_refused(results):
+    path = results / "avoiding_episodes-fm-s0.parquet"
+    df, meta = read_table(path)
+    meta["config"]["train"]["epochs"] = 1000  # a forged recipe over the same rows
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    pq.write_table(table.replace_schema_metadata({b"slfm": json.dumps(meta).encode()}), path)
+    single_error(report(results), str(path), "slfm metadata does not match its recorded digest (edited?)")
+
+
 def test_a_table_without_a_recorded_digest_is_read_as_before(results):
     path = results / "avoiding_episodes-fm-s0.parquet"
     df, meta = read_table(path)
     table = pa.Table.from_pandas(df, preserve_index=False)
-    older = {k: v for k, v in meta.items() if k != ROWS_DIGEST}  # as tables written before digests
+    older = {k: v for k, v in meta.items() if k not in (ROWS_DIGEST, META_DIGEST)}  # as tables before digests
     pq.write_table(table.replace_schema_metadata({b"slfm": json.dumps(older).encode()}), path)
     result = report(results)
     assert result.exit_code == 0, result.output

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -9,6 +11,7 @@ from protocols.control import TaskEvaluation, rollout_schedules
 from protocols.selector import SelectorBatch, SelectorEnv
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError, build
+from slfm_cli.core.tables import META_DIGEST, ROWS_DIGEST
 from slfm_cli.core.train import train
 from tasks.avoiding_task import AvoidingTask
 from tasks.registry import get_task
@@ -162,7 +165,10 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
     assert (collect([tmp_path / "z"])["avoiding_control"].fit_success == z.fit_success).all()
     legacy = tmp_path / "legacy" / "avoiding_control-slfm-s0-ppo-slots50-noise-zero-fit0-1.parquet"
     legacy.parent.mkdir()
-    pq.write_table(pq.read_table(tmp_path / "z" / legacy.name).drop(["open_loop_fit_success"]), legacy)
+    older = pq.read_table(tmp_path / "z" / legacy.name).drop(["open_loop_fit_success"])
+    meta = json.loads(older.schema.metadata[b"slfm"])  # tables of then recorded no digests
+    meta = {k: v for k, v in meta.items() if k not in (ROWS_DIGEST, META_DIGEST)}
+    pq.write_table(older.replace_schema_metadata({b"slfm": json.dumps(meta).encode()}), legacy)
     assert collect([legacy.parent])["avoiding_control"].fit_success.isna().all()
     bad = runner.invoke(app, [*args, "--warm-start", "random", "--out", str(tmp_path / "c")])
     assert bad.exit_code == 1 and "--warm-start must be one of" in bad.output

@@ -85,7 +85,9 @@ def test_the_exact_controls_change_nothing(run, tmp_path):
     protocol = task.protocol({})
     prefix = task.pair_outcome_prefix or task.outcome_name
     for method, ck in cks.items():
-        cfg = InterveneConfig(pairs=parse_pairs("all", ck.cfg.model.n_handles), window=2, n_states=2, candidates=16,
+        # every pair of up to four handles; of more (Kitchen's eight: 28 pairs), two disjoint ones, as cheap
+        pairs = parse_pairs("all" if ck.cfg.model.n_handles <= 4 else "0-1,2-3", ck.cfg.model.n_handles)
+        cfg = InterveneConfig(pairs=pairs, window=2, n_states=2, candidates=16,
                               chunk=2, seed=0, entropy_threshold=0.0, task_options=protocol.options)
         states = find_matched_states(ck, cfg, protocol, evaluation)
         assert len(states), f"the tiny {method} run of task '{task.name}' meets no decision rule in 16 episodes"

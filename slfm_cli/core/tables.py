@@ -17,6 +17,7 @@ from .provenance import stamp
 
 META_KEY = b"slfm"
 ROWS_DIGEST = "rows_ipc_sha256"
+META_DIGEST = "meta_sha256"  # of the metadata itself, both digests left out: an edited config or method is caught
 
 # A table kind's schema, declared beside the code that writes it and read by `slfm report`: the columns the
 # report reads and the dtype each must have (checked, never cast; no missing values unless ANY or FLOAT_NA),
@@ -69,6 +70,12 @@ def rows_digest(table: pa.Table) -> str:
     return hashlib.sha256(sink.getvalue()).hexdigest()
 
 
+def meta_digest(meta: dict) -> str:
+    """SHA-256 of a table's slfm metadata as written (sorted-key JSON), its two digests left out."""
+    rest = {k: v for k, v in meta.items() if k not in (ROWS_DIGEST, META_DIGEST)}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True).encode()).hexdigest()
+
+
 def write_table(df: pd.DataFrame, path: Path, kind: str, config: dict | None = None,
                 extra: dict | None = None) -> Path:
     """Write `df` to `path` (zstd Parquet), carrying kind, config, commit and versions, the digest of its rows
@@ -84,6 +91,7 @@ def write_table(df: pd.DataFrame, path: Path, kind: str, config: dict | None = N
             meta["method_source"] = method_source(config["method"])
         except ConfigError:  # a method no longer registered (a table rewritten from an old run's config)
             meta["method_source"] = None
+    meta[META_DIGEST] = meta_digest(meta)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}),
                                            META_KEY: json.dumps(meta, sort_keys=True).encode()})
     tmp = atomic_path(path)
@@ -147,8 +155,9 @@ def recover_tables(out_dir: Path, unit: str, names: list[str]) -> None:
 
 
 def read_table(path: Path, check_rows: bool = False) -> tuple[pd.DataFrame, dict]:
-    """A table's rows and slfm metadata; with check_rows, rows that differ from the digest recorded when the
-    table was written are a TableError (a table written before digests were recorded has none to check)."""
+    """A table's rows and slfm metadata; with check_rows, rows or metadata that differ from the digests recorded
+    when the table was written are a TableError (a table written before digests were recorded has none to
+    check)."""
     try:
         table = pq.read_table(path)
     except (OSError, pa.ArrowInvalid) as exc:
@@ -159,6 +168,8 @@ def read_table(path: Path, check_rows: bool = False) -> tuple[pd.DataFrame, dict
     meta = json.loads(raw)
     if check_rows and isinstance(meta, dict) and ROWS_DIGEST in meta and meta[ROWS_DIGEST] != rows_digest(table):
         raise TableError(f"{path}: rows do not match their recorded digest (edited?)")
+    if check_rows and isinstance(meta, dict) and META_DIGEST in meta and meta[META_DIGEST] != meta_digest(meta):
+        raise TableError(f"{path}: its slfm metadata does not match its recorded digest (edited?)")
     return table.to_pandas(), meta
 
 

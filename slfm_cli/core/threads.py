@@ -1,15 +1,16 @@
 """How many intra-op threads torch runs a job's network on.
 
-torch's default is one thread per core of the machine. That is slowest exactly where slfm runs most: its
-networks are small (a residual MLP of about a million weights, a batch of 256 or 480 rows), so the
-threads' work per layer is short and they spend it waiting on each other; with another CPU-bound job on
-the cores they are descheduled at every barrier (BENCHMARKS.md, "Threads and a busy machine": 15 times
-slower with two threads than with one on two busy cores). So: a network below SMALL_NETWORK_WEIGHTS
-weights runs on one thread; a larger one on its share of the cores available to the process (its CPU
-affinity and cgroup quota), divided among the jobs started together (`SLFM_JOBS`, set by `slfm sweep`
-for its workers), and never more than `OMP_NUM_THREADS` where a scheduler (Ray sets it to a task's CPUs)
-or the user set it. `train.threads` set to a number overrides all of these. The thread count changes no result
-of a job kept to one count; it is recorded with the config.
+torch's default is one thread per core of the machine. On two idle cores that is about 1.7 times faster
+than one thread for slfm's networks, but beside one other CPU-bound job it is 1.6 to 2.6 times slower:
+the threads are descheduled at every barrier of every layer (BENCHMARKS.md, "Threads and a busy
+machine"), and a sweep of two workers on two cores runs four threads. The thread count can also change
+the last bits of a parallel reduction, so a run trained on one thread gives the same numbers on a
+machine of any core count and load. So: a network below SMALL_NETWORK_WEIGHTS weights (every MLP of the
+presets) runs on one thread; a larger one (Diffusion Policy's U-Net), whose training is impractical on
+one, on its share of the cores available to the process (its CPU affinity and cgroup quota) divided among
+the jobs started together (`SLFM_JOBS`, set by `slfm sweep` for its workers), and never more than
+`OMP_NUM_THREADS` where a scheduler (Ray sets it to a task's CPUs) or the user set it. `train.threads`
+set to a number overrides all of these.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import math
 import os
 from pathlib import Path
 
-SMALL_NETWORK_WEIGHTS = 4_000_000  # measured: below this one thread is fastest on 2 cores, idle or busy
+SMALL_NETWORK_WEIGHTS = 4_000_000  # the presets' MLPs have 0.1 to 1.5 million; the U-Net at width 256, 66 million
 JOBS_ENV = "SLFM_JOBS"  # how many jobs share the cores (slfm sweep sets it for its workers)
 
 
