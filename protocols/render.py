@@ -19,7 +19,6 @@ intervention window is open, and the header says so.
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -373,17 +372,12 @@ def record_sources(written: list[dict[str, Path]], sources: list[Path]) -> list[
     shows it only while those tables are the ones in its folders."""
     import json
 
-    from slfm_cli.core.tables import atomic_path, table_digest
+    from slfm_cli.core.tables import table_digest, write_text
 
     record = json.dumps({"rendered_from": {p.name: table_digest(p) for p in sources}}, sort_keys=True)
     for files in written:
         target = record_path(files["mp4"])
-        tmp = atomic_path(target)
-        try:
-            tmp.write_text(record)
-            os.replace(tmp, target)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_text(target, record)
         files["record"] = target
     return written
 

@@ -15,15 +15,15 @@ import functools
 import importlib
 import importlib.metadata
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError
+from slfm_cli.core.entry_points import PROJECT, Entry, by_name
+from slfm_cli.core.entry_points import discover as discover_entries
 from slfm_cli.core.task_contract import Task
 
 GROUP = "slfm.tasks"
-PROJECT = "slfm"
 BUILTIN_TASKS = {
     "crossing": "tasks.crossing:CrossingTask",
     "avoiding": "tasks.avoiding_task:AvoidingTask",
@@ -38,30 +38,17 @@ class TaskError(ConfigError):
     """A task that is not registered, or a registered one that breaks the contract."""
 
 
-@dataclass(frozen=True)
-class TaskEntry:
-    name: str
-    target: str  # "module:Class"
-    package: str
-
-    @property
-    def where(self) -> str:
-        return f"package '{self.package}', entry point '{self.name} = {self.target}'"
+TaskEntry = Entry  # one entry point of GROUP
 
 
 def discover() -> list[TaskEntry]:
-    found = [TaskEntry(ep.name, ep.value, ep.dist.name if ep.dist is not None else "(unknown package)")
-             for ep in importlib.metadata.entry_points(group=GROUP)]
-    if not any(entry.package == PROJECT for entry in found):
-        found = [TaskEntry(name, target, PROJECT) for name, target in BUILTIN_TASKS.items()] + found
-    return list(dict.fromkeys(found))
+    """Every entry point of GROUP on this interpreter's path; slfm's own from BUILTIN_TASKS where its
+    metadata declares none."""
+    return discover_entries(GROUP, BUILTIN_TASKS)
 
 
 def _entries() -> dict[str, list[TaskEntry]]:
-    out: dict[str, list[TaskEntry]] = {}
-    for entry in discover():
-        out.setdefault(entry.name, []).append(entry)
-    return out
+    return by_name(discover())
 
 
 def task_names() -> tuple[str, ...]:

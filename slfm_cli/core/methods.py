@@ -36,7 +36,6 @@ import importlib.metadata
 import random
 import re
 import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,10 +43,11 @@ import torch
 
 from . import rng
 from .config import ConfigError, ModelConfig, RunConfig
+from .entry_points import PROJECT, Entry, by_name
+from .entry_points import discover as discover_entries
 from .method_contract import RESERVED_CHANGE_KINDS, Method, TrainDraws
 
 GROUP = "slfm.methods"
-PROJECT = "slfm"
 # slfm's own entry points of GROUP, in the order reports list the methods (pyproject.toml holds the same)
 BUILTIN_METHODS = {
     "slfm": "slfm_cli.core.policy:SLFMPolicy",
@@ -80,34 +80,17 @@ class MethodError(ConfigError):
     """A method that is not registered, or a registered one that breaks the contract."""
 
 
-@dataclass(frozen=True)
-class MethodEntry:
-    """One entry point of GROUP: `name = target` declared by the distribution `package`."""
-
-    name: str
-    target: str  # "module:Class"
-    package: str
-
-    @property
-    def where(self) -> str:
-        return f"package '{self.package}', entry point '{self.name} = {self.target}'"
+MethodEntry = Entry  # one entry point of GROUP
 
 
 def discover() -> list[MethodEntry]:
     """Every entry point of GROUP on this interpreter's path; slfm's own from BUILTIN_METHODS where
     its metadata declares none."""
-    found = [MethodEntry(ep.name, ep.value, ep.dist.name if ep.dist is not None else "(unknown package)")
-             for ep in importlib.metadata.entry_points(group=GROUP)]
-    if not any(entry.package == PROJECT for entry in found):
-        found = [MethodEntry(name, target, PROJECT) for name, target in BUILTIN_METHODS.items()] + found
-    return list(dict.fromkeys(found))
+    return discover_entries(GROUP, BUILTIN_METHODS)
 
 
 def _entries() -> dict[str, list[MethodEntry]]:
-    out: dict[str, list[MethodEntry]] = {}
-    for entry in discover():
-        out.setdefault(entry.name, []).append(entry)
-    return out
+    return by_name(discover())
 
 
 def method_names() -> tuple[str, ...]:

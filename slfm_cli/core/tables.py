@@ -45,6 +45,16 @@ def atomic_path(path: Path):
     return Path(tmp)
 
 
+def write_text(target: Path, text: str) -> None:
+    """Write a text file atomically (a temporary sibling, then renamed)."""
+    tmp = atomic_path(target)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def rows_digest(table: pa.Table) -> str:
     """SHA-256 of a table's rows: the Arrow IPC stream of its columns, schema metadata left out (it holds the
     digest), chunks combined (Parquet reads back one chunk per row group), list items named as Arrow names them

@@ -15,7 +15,7 @@ import pandas as pd
 
 from protocols.rollout import FAR_STD
 
-from .common import write_text
+from ..core.tables import write_text
 from .control import control_section
 from .loading import collect, collect_inputs
 from .provenance import provenance_section

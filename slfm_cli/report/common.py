@@ -89,16 +89,6 @@ def save_figure(fig, target: Path, rect: tuple[float, float, float, float] | Non
         plt.close(fig)
 
 
-def write_text(target: Path, text: str) -> None:
-    """Write a report file atomically (a temporary sibling, then renamed)."""
-    tmp = atomic_path(target)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def training_length_figure(curves: list[tuple[str, pd.DataFrame, tuple]], panels: list[tuple[str, str]],
                            target: Path) -> None:
     """Metrics against training epochs: one panel per (column, axis label), one colour per curve (label,

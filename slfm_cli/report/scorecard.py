@@ -35,8 +35,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from ..core.tables import TableError
-from .common import base_preset, two_level_bootstrap, write_text
+from ..core.tables import TableError, write_text
+from .common import base_preset, two_level_bootstrap
 from .control import FORM, fit_streams_text
 
 CLAIMS_FILE = Path(__file__).with_name("claims.toml")
