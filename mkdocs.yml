@@ -72,6 +72,10 @@ nav:
       - Summary: results/avoiding-d3il-rerun.md
       - Report: results/avoiding-d3il-rerun/report.md
       - Scorecard: results/avoiding-d3il-rerun/reproduction.md
+    - "Handle vs source noise at equal budget":
+      - Summary: results/avoiding-d3il-interfaces.md
+      - Report: results/avoiding-d3il-interfaces/report.md
+      - Scorecard: results/avoiding-d3il-interfaces/reproduction.md
     - "One setting changed": results/avoiding-d3il-settings.md
     - "Source separation": results/avoiding-d3il-sources.md
     - "Intervention window":

@@ -127,6 +127,29 @@ def test_every_figure_of_the_site_is_a_committed_report_output():
             assert resolved in report_outputs, f"{page.relative_to(ROOT)} shows {target}, not a committed report figure"
 
 
+def nav_pages(entry) -> list[str]:
+    """Every page a mkdocs.yml `nav` entry (a page, a titled page or a titled section) names."""
+    if isinstance(entry, str):
+        return [entry]
+    if isinstance(entry, list):
+        return [page for item in entry for page in nav_pages(item)]
+    return [page for value in entry.values() for page in nav_pages(value)]
+
+
+def test_every_page_of_the_site_is_in_the_navigation_and_every_nav_page_exists():
+    """`mkdocs build --strict` (CI) fails on a page outside the navigation; a results folder committed
+    with its report but without a nav entry is caught here, before CI."""
+    import yaml
+
+    config = yaml.load((ROOT / "mkdocs.yml").read_text(), Loader=yaml.BaseLoader)
+    in_nav = set(nav_pages(config["nav"]))
+    served = {p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs").rglob("*.md")}
+    served |= {site for site in hooks().mounted_files() if site.endswith(".md")}
+    served.add(hooks().CLI_REFERENCE)
+    assert served - in_nav == set(), "pages outside mkdocs.yml's nav"
+    assert in_nav - served == set(), "nav pages that do not exist"
+
+
 # --- the results index ---------------------------------------------------------------------------
 
 def machines_of(folder: Path) -> set[str]:
