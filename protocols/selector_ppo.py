@@ -216,6 +216,9 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: Ta
     model = sb3.PPO("MlpPolicy", env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
                     learning_rate=ppo.learning_rate, ent_coef=ppo.ent_coef, gamma=1.0, gae_lambda=1.0,
                     seed=cfg.seed, device="cpu", verbose=0)
+    # a logger of no outputs: SB3's default one makes an empty SB3-<time> folder in the temp dir per run
+    from stable_baselines3.common.logger import Logger
+    model.set_logger(Logger(folder=None, output_formats=[]))
     bc_accuracy, bc_epochs = _behaviour_clone(model, bc_obs, bc_act, ppo.bc_epochs, cfg.seed)
 
     def greedy(obs, slot):

@@ -115,8 +115,13 @@ def test_refuses_methods_without_handles_and_bad_actions(cks, physics, bench):
         env.step(4)
 
 
-def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
+def test_ppo_selector_through_the_command_is_reproducible(tmp_path, monkeypatch):
     pytest.importorskip("stable_baselines3", reason="the PPO selector needs the optional extra slfm[rl]")
+    import tempfile
+
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
     from typer.testing import CliRunner
 
     from slfm_cli.cli import app
@@ -139,6 +144,7 @@ def test_ppo_selector_through_the_command_is_reproducible(tmp_path):
         assert meta["ppo"]["timesteps"] == 64 and meta["timing"]["bc_accuracy"] >= 0
         assert 1 <= meta["timing"]["bc_epochs"] <= meta["ppo"]["bc_epochs"]
     assert tables[0].equals(tables[1])
+    assert list(scratch.glob("SB3-*")) == [], "PPO left SB3 logger folders in the temp dir"
     t = tables[0]
     assert t.target.tolist() == ["000", "012"] and (t.schedule == "closed loop").all()
     assert {"open_loop_schedule", "open_loop_test_success"} <= set(t.columns)
