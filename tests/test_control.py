@@ -174,6 +174,12 @@ def test_control_report_draws_one_path_per_reached_route(tmp_path):
     text = control_section(rows, tmp_path, AVOIDING)
     assert (tmp_path / "control_routes.png").stat().st_size > 0
     assert "(1 of 2 targets)" in text
+    # a noise-steered run with more paths is not drawn: the figure colours each path by its handle
+    noise = rows.assign(interface="noise", noise_space="continuous", atoms=0, search="cem",
+                        path=[path, path], path_handle=[[0] * 10, [0] * 10], path_decisions=[[0, 5], [0, 5]])
+    handle = rows.assign(interface="handle", noise_space="", atoms=0)
+    text = control_section(pd.concat([handle, noise], ignore_index=True), tmp_path, AVOIDING)
+    assert "exhaustive search" in text and "(1 of 2 targets)" in text
 
 
 @pytest.mark.parametrize("args,needle", [

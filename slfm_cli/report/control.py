@@ -166,7 +166,8 @@ def control_section(rows: pd.DataFrame, out: Path, task) -> str:
 
 def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
     """The run (setting, method, seed, search, schedule shape) whose paths the figure shows: SL-FM
-    first, its lowest seed, the most targets with a path."""
+    first, steered through its handle (the figure colours the path by the active handle), its lowest
+    seed, the most targets with a path."""
     if "path" not in rows:
         return None
     with_paths = rows[rows.path.notna()]
@@ -175,7 +176,9 @@ def _figure_run(rows: pd.DataFrame) -> pd.DataFrame | None:
     run_keys = [*GROUP, "method", "seed", *RUN_KIND]
     keys = with_paths.groupby(run_keys, sort=False).size().reset_index(name="n")
     keys["not_slfm"] = keys.method != "slfm"
-    best = keys.sort_values(["not_slfm", "seed", "n"], ascending=[True, True, False], kind="stable").iloc[0]
+    keys["not_handle"] = keys.interface != "handle"
+    best = keys.sort_values(["not_slfm", "not_handle", "seed", "n"], ascending=[True, True, True, False],
+                            kind="stable").iloc[0]
     return rows[rows[run_keys].eq(best[run_keys]).all(axis=1)]
 
 
