@@ -144,8 +144,9 @@ def test_every_page_of_the_site_is_in_the_navigation_and_every_nav_page_exists()
     config = yaml.load((ROOT / "mkdocs.yml").read_text(), Loader=yaml.BaseLoader)
     in_nav = set(nav_pages(config["nav"]))
     served = {p.relative_to(ROOT / "docs").as_posix() for p in (ROOT / "docs").rglob("*.md")}
-    served |= {site for site in hooks().mounted_files() if site.endswith(".md")}
-    served.add(hooks().CLI_REFERENCE)
+    site_hooks = hooks()
+    served |= {site for site in site_hooks.mounted_files() if site.endswith(".md")}
+    served.add(site_hooks.CLI_REFERENCE)
     assert served - in_nav == set(), "pages outside mkdocs.yml's nav"
     assert in_nav - served == set(), "nav pages that do not exist"
 
