@@ -27,11 +27,12 @@ from __future__ import annotations
 import math
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from slfm_cli.core.task_contract import BatchState
 from tasks.avoiding_scene import DY, MID, OFF, Y0
 
 # Levels, finish line and gaps, from the scene's constants as D3IL computes them.
@@ -140,7 +141,7 @@ def make_physics(backend: str, l3_radius: float = 0.025, data_root: Path | None 
 
 
 @dataclass
-class AvoidingState:
+class AvoidingState(BatchState):
     """Everything needed to continue a batch of episodes bit for bit; axis 0 is the batch."""
 
     physics: np.ndarray  # (n, state_size) float64, the backend's rows
@@ -153,27 +154,9 @@ class AvoidingState:
     route_digits: np.ndarray  # (n, 3) int64, UNREACHED where not latched, UNLABELLED on a split
     unstable: np.ndarray  # (n,) bool, ended by a simulator instability (a failure, never a success)
 
-    def __len__(self) -> int:
-        return self.physics.shape[0]
-
-    def _map(self, fn) -> AvoidingState:
-        return AvoidingState(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
-
-    def take(self, indices) -> AvoidingState:
-        """A copy holding the rows at indices (an index array or boolean mask)."""
-        return self._map(lambda a: a[np.asarray(indices)].copy())
-
     def repeat(self, k: int) -> AvoidingState:
         """Each row repeated k times in place: rows [a, b] -> [a]*k + [b]*k."""
         return self._map(lambda a: np.repeat(a, k, axis=0))
-
-    def copy(self) -> AvoidingState:
-        return self._map(np.copy)
-
-    @staticmethod
-    def concatenate(states: Sequence[AvoidingState]) -> AvoidingState:
-        names = [f.name for f in fields(AvoidingState)]
-        return AvoidingState(**{n: np.concatenate([getattr(s, n) for s in states]) for n in names})
 
 
 @dataclass(frozen=True)

@@ -27,8 +27,8 @@ from __future__ import annotations
 
 import importlib
 import itertools
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,7 @@ import numpy as np
 from slfm_cli.core.config import ConfigError, RunConfig
 from slfm_cli.core.data import DataError, Dataset, episodes_to_dataset
 from slfm_cli.core.tables import FLOAT, INT
-from slfm_cli.core.task_contract import Evaluation, Task, refuse_options
+from slfm_cli.core.task_contract import BatchState, Evaluation, Task, refuse_options
 
 DEFAULT_FIRST_SEED = 100_000
 MAX_LABEL_CHARS = 64
@@ -154,7 +154,7 @@ def env_shape(spec: GymSpec) -> EnvShape:
 # -- the batched simulator ---------------------------------------------------------------------------------
 
 @dataclass
-class GymState:
+class GymState(BatchState):
     """Everything needed to continue a batch of gymnasium episodes bit for bit; axis 0 is the batch."""
 
     reset_seed: np.ndarray  # (n,) int64
@@ -169,21 +169,6 @@ class GymState:
     info: np.ndarray  # (n,) object: the last info dict
     sim_id: np.ndarray  # (n,) int64, the env that held the row when it was taken
 
-    def __len__(self) -> int:
-        return len(self.steps)
-
-    def _map(self, fn) -> GymState:
-        return GymState(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
-
-    def take(self, indices) -> GymState:
-        return self._map(lambda a: a[np.asarray(indices)].copy())
-
-    def copy(self) -> GymState:
-        return self._map(np.copy)
-
-    @staticmethod
-    def concatenate(states: Sequence[GymState]) -> GymState:
-        return GymState(**{f.name: np.concatenate([getattr(s, f.name) for s in states]) for f in fields(GymState)})
 
     @property
     def returns(self) -> np.ndarray:

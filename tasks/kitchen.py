@@ -39,10 +39,11 @@ the same four functions when, and only when, the installed ones fail on a one-hi
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
+
+from slfm_cli.core.task_contract import BatchState
 
 ENV_ID = "FrankaKitchen-v1"
 MAX_STEPS = 500
@@ -173,7 +174,7 @@ def _set_rng_words(generator: np.random.Generator, words: np.ndarray) -> None:
 
 
 @dataclass
-class KitchenState:
+class KitchenState(BatchState):
     """Everything needed to continue a batch of Kitchen episodes bit for bit; axis 0 is the batch."""
 
     reset_seed: np.ndarray  # (n,) int64
@@ -185,22 +186,6 @@ class KitchenState:
     done: np.ndarray  # (n,) bool
     completed_step: np.ndarray  # (n, 7) int64, env step at which each of SUBTASKS was completed, NOT_DONE = not yet
 
-    def __len__(self) -> int:
-        return len(self.steps)
-
-    def _map(self, fn) -> KitchenState:
-        return KitchenState(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
-
-    def take(self, indices) -> KitchenState:
-        return self._map(lambda a: a[np.asarray(indices)].copy())
-
-    def copy(self) -> KitchenState:
-        return self._map(np.copy)
-
-    @staticmethod
-    def concatenate(states: Sequence[KitchenState]) -> KitchenState:
-        names = [f.name for f in fields(KitchenState)]
-        return KitchenState(**{n: np.concatenate([getattr(s, n) for s in states]) for n in names})
 
     @property
     def completed(self) -> np.ndarray:

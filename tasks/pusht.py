@@ -39,10 +39,11 @@ from __future__ import annotations
 import itertools
 import math
 import os
-from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import numpy as np
+
+from slfm_cli.core.task_contract import BatchState
 
 MAX_STEPS = 300
 TEST_SEED = 100_000  # Diffusion Policy's first PushT test seed
@@ -195,7 +196,7 @@ def simulator_version() -> str:
 
 
 @dataclass
-class PushTState:
+class PushTState(BatchState):
     """Everything needed to continue a batch of PushT episodes bit for bit; axis 0 is the batch."""
 
     reset_seed: np.ndarray  # (n,) int64
@@ -212,22 +213,6 @@ class PushTState:
     contact_steps: np.ndarray  # (n, 4) int64, env steps ending in contact with each side
     sim_id: np.ndarray  # (n,) int64, the simulator that held this row when it was taken
 
-    def __len__(self) -> int:
-        return len(self.steps)
-
-    def _map(self, fn) -> PushTState:
-        return PushTState(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
-
-    def take(self, indices) -> PushTState:
-        return self._map(lambda a: a[np.asarray(indices)].copy())
-
-    def copy(self) -> PushTState:
-        return self._map(np.copy)
-
-    @staticmethod
-    def concatenate(states: Sequence[PushTState]) -> PushTState:
-        names = [f.name for f in fields(PushTState)]
-        return PushTState(**{n: np.concatenate([getattr(s, n) for s in states]) for n in names})
 
 
 @dataclass(frozen=True)

@@ -52,9 +52,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, Self
 
 import numpy as np
 
@@ -73,12 +73,34 @@ class StepResult(Protocol):
     steps: np.ndarray  # (n,) env steps taken
 
 
+class BatchState:
+    """The row operations of a dataclass whose every field is an array with the batch on axis 0."""
+
+    def __len__(self) -> int:
+        return len(getattr(self, fields(self)[0].name))
+
+    def _map(self, fn) -> Self:
+        return type(self)(**{f.name: fn(getattr(self, f.name)) for f in fields(self)})
+
+    def take(self, indices) -> Self:
+        """A copy holding the rows at indices (an index array or boolean mask)."""
+        return self._map(lambda a: a[np.asarray(indices)].copy())
+
+    def copy(self) -> Self:
+        return self._map(np.copy)
+
+    @classmethod
+    def concatenate(cls, states: Sequence[Self]) -> Self:
+        return cls(**{f.name: np.concatenate([getattr(s, f.name) for s in states]) for f in fields(cls)})
+
+
 class Simulator(Protocol):
     """A batch of episodes advanced together; finished episodes stay frozen.
 
     A state (what `snapshot` returns and `restore` takes) holds everything needed to continue its rows
     bit for bit and offers `take(indices)` (a copy of some rows, in order, repeats allowed) and
-    `concatenate(states)` (a static method), so a protocol can copy a matched state into branches.
+    `concatenate(states)` (a class or static method), so a protocol can copy a matched state into branches;
+    a dataclass of batch arrays gets both by subclassing `BatchState`.
     """
 
     POSITION: slice  # the part of an observation frame that trails, paths and separations measure
