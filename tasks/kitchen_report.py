@@ -70,14 +70,12 @@ def handle_subtask_correlation(episodes: pd.DataFrame, execute_steps: int, n_han
 
 def handle_subtask_figure(correlation: pd.DataFrame, target: Path, title: str = "") -> Path:
     """The heat map of a handle_subtask_correlation (handles as rows, subtasks as columns), as a PNG."""
-    import os
-
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from slfm_cli.core.tables import atomic_path
+    from slfm_cli.report.common import save_figure
 
     values = correlation.to_numpy(dtype=np.float64)
     finite = values[np.isfinite(values)]
@@ -93,15 +91,8 @@ def handle_subtask_figure(correlation: pd.DataFrame, target: Path, title: str = 
     ax.set_ylabel("source handle")
     ax.set_title(title or "source-handle / subtask correlation (phi)", fontsize=9)
     fig.colorbar(image, ax=ax, fraction=0.04)
-    fig.tight_layout()
     target = Path(target)
-    tmp = atomic_path(target)  # written whole, then renamed: never a half-written figure
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-        plt.close(fig)
+    save_figure(fig, target)  # written whole, then renamed: never a half-written figure
     return target
 
 
