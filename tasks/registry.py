@@ -19,7 +19,7 @@ from pathlib import Path
 
 from slfm_cli.core import checkpoint
 from slfm_cli.core.config import ConfigError
-from slfm_cli.core.entry_points import PROJECT, Entry, by_name
+from slfm_cli.core.entry_points import Entry, by_name, only_entry
 from slfm_cli.core.entry_points import discover as discover_entries
 from slfm_cli.core.task_contract import Task
 
@@ -59,16 +59,7 @@ def task_names() -> tuple[str, ...]:
 
 
 def entry_of(name: str) -> TaskEntry:
-    entries = _entries().get(name, [])
-    if not entries:
-        raise TaskError(f"unknown task '{name}' (choose from {', '.join(task_names())}; a plugin adds one "
-                        f"through an '{GROUP}' entry point)")
-    if len(entries) > 1:
-        own = [e for e in entries if e.package == PROJECT]
-        others = "; ".join(e.where for e in entries if e.package != PROJECT)
-        clash = f"clashes with the built-in task '{name}'" if own else "is declared more than once"
-        raise TaskError(f"task '{name}' of {others} {clash}: rename that entry point or uninstall the package")
-    return entries[0]
+    return only_entry("task", name, _entries().get(name, []), GROUP, task_names(), TaskError)
 
 
 def _first_line(exc: BaseException) -> str:

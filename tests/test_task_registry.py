@@ -11,6 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from slfm_cli.cli import app
+from slfm_cli.core.entry_points import PROJECT
 from tasks import registry
 
 
@@ -55,7 +56,7 @@ GOOD = """
 
 def test_the_projects_entry_points_are_the_builtin_table():
     found = {ep.name: ep.value for ep in importlib.metadata.entry_points(group=registry.GROUP)
-             if ep.dist is not None and ep.dist.name == registry.PROJECT}
+             if ep.dist is not None and ep.dist.name == PROJECT}
     assert found == registry.BUILTIN_TASKS
     assert registry.task_names()[:3] == ("crossing", "avoiding", "pusht")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib.metadata
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 PROJECT = "slfm"
@@ -37,3 +38,17 @@ def by_name(entries: list[Entry]) -> dict[str, list[Entry]]:
     for entry in entries:
         out.setdefault(entry.name, []).append(entry)
     return out
+
+
+def only_entry(kind: str, name: str, entries: list[Entry], group: str, choices: Sequence[str],
+               error: type[Exception]) -> Entry:
+    """The one entry of `kind` (method, task) declared under name; `error` when there is none or more than one."""
+    if not entries:
+        raise error(f"unknown {kind} '{name}' (choose from {', '.join(choices)}; a plugin adds one through an "
+                    f"'{group}' entry point)")
+    if len(entries) > 1:
+        own = [e for e in entries if e.package == PROJECT]
+        others = "; ".join(e.where for e in entries if e.package != PROJECT)
+        clash = f"clashes with the built-in {kind} '{name}'" if own else "is declared more than once"
+        raise error(f"{kind} '{name}' of {others} {clash}: rename that entry point or uninstall the package")
+    return entries[0]

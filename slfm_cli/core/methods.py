@@ -43,7 +43,7 @@ import torch
 
 from . import rng
 from .config import ConfigError, ModelConfig, RunConfig
-from .entry_points import PROJECT, Entry, by_name
+from .entry_points import PROJECT, Entry, by_name, only_entry
 from .entry_points import discover as discover_entries
 from .method_contract import RESERVED_CHANGE_KINDS, Method, TrainDraws
 
@@ -103,19 +103,11 @@ def method_names() -> tuple[str, ...]:
 
 def entry_of(name: str) -> MethodEntry:
     """The one entry point registered under name; a MethodError when there is none or more than one."""
-    entries = _entries().get(name, [])
-    if not entries:
-        raise MethodError(f"unknown method '{name}' (choose from {', '.join(method_names())}; "
-                          f"a plugin adds one through an '{GROUP}' entry point)")
-    if len(entries) > 1:
-        own = [e for e in entries if e.package == PROJECT]
-        others = "; ".join(e.where for e in entries if e.package != PROJECT)
-        clash = f"clashes with the built-in method '{name}'" if own else "is declared more than once"
-        raise MethodError(f"method '{name}' of {others} {clash}: rename that entry point or uninstall the package")
+    entry = only_entry("method", name, _entries().get(name, []), GROUP, method_names(), MethodError)
     if not NAME_PATTERN.fullmatch(name) or ".." in name:
-        raise MethodError(f"method '{name}' ({entries[0].where}): a method name names run folders and tables, so it "
+        raise MethodError(f"method '{name}' ({entry.where}): a method name names run folders and tables, so it "
                           "is letters, digits and . _ + - (at most 64, no '..', no '/'): rename that entry point")
-    return entries[0]
+    return entry
 
 
 def method_class(name: str) -> type[Method]:
