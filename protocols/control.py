@@ -32,8 +32,11 @@ was chosen on. Search:
 `source_noise`: `stream`, the draws a schedule does not set at its calls come from the episode's
 streams as in free sampling; `zero`, they take fixed values (the handle interface: the forced
 handle's mean, noise 0; the noise interface on a method with handles: the handle drawn at the
-uniform 0.5, the median of pi(.|s)); with nothing left to draw (`both`, or `noise` on a method
-without handles) the two coincide. Either way the calls after the last slot sample freely.
+uniform 0.5, the median of pi(.|s)), and so do the calls after the last slot (the handle drawn at
+the uniform 0.5, source noise 0: nothing of a rollout is left to the streams but a sampler's
+per-step noise, so where every episode starts alike, as on Avoiding, fit and test success agree).
+With `stream` the calls after the last slot sample freely. Column `tail_noise`: what the calls after
+the last slot drew (tables made before it existed sampled them freely under either value).
 
 A rollout succeeds for a target when it ends successfully with exactly that outcome (Avoiding: the route). The free
 baseline is the same rate for free sampling on the test episodes; per target the table keeps
@@ -279,9 +282,16 @@ def _per_call(plans: Plans, rows_schedule: np.ndarray, every: int) -> tuple[np.n
     return handles, np.repeat(plans.noise, every, axis=1)[rows_schedule].transpose(1, 0, 2)
 
 
+def fixed_draws(cfg: ControlConfig) -> tuple[bool, bool, bool]:
+    """(zero_noise, fixed_handle_draw, fixed_tail) of a run's rollouts: with `--source-noise zero` every draw its
+    schedule does not set takes a fixed value, at the slots' calls and at the calls after the last slot."""
+    zero = cfg.source_noise == "zero"
+    return zero and cfg.interface == "handle", zero and cfg.interface == "noise", zero
+
+
 def rollout_schedules(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: np.ndarray | Plans,
                       episodes: np.ndarray, every: int, zero_noise: bool = False,
-                      fixed_handle_draw: bool = False) -> pd.DataFrame:
+                      fixed_handle_draw: bool = False, fixed_tail: bool = False) -> pd.DataFrame:
     """Every schedule (handles (S, slots), or Plans) on every stream episode, one batch: rows (schedule,
     episode, route, success)."""
     plans = schedules if isinstance(schedules, Plans) else Plans(np.asarray(schedules, dtype=np.int64))
@@ -295,7 +305,7 @@ def rollout_schedules(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedule
     rows_unique = np.repeat(np.arange(len(unique)), n_e)
     handles, noise = _per_call(unique, rows_unique, every)
     free = (unique.handles < 0).all() and unique.noise is None
-    plan = None if free else OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw)  # free: deployment
+    plan = None if free else OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw, fixed_tail)  # free: deploy
     sim = bench.evaluation.make()
     try:
         runner = Rollouts(ck, seed, sim)
@@ -310,7 +320,7 @@ def rollout_schedules(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedule
 
 def schedule_paths(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: np.ndarray | Plans,
                    episodes: np.ndarray, every: int, zero_noise: bool = False,
-                   fixed_handle_draw: bool = False) -> list[dict]:
+                   fixed_handle_draw: bool = False, fixed_tail: bool = False) -> list[dict]:
     """Rollout i of schedule i on stream episode i, logged: its path (the position part of the observation at
     the start, then after each step), the handle that produced each step's action and the path indices of the
     slot decisions.
@@ -325,7 +335,8 @@ def schedule_paths(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: 
         position = sim.POSITION
         start = state.history[:, -1, position].copy()
         steps, calls = StepLog(), CallLog()
-        runner.run(state, schedule=OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw), steps_log=steps,
+        runner.run(state, schedule=OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw, fixed_tail),
+                   steps_log=steps,
                    calls_log=calls)
     finally:
         sim.close()
@@ -386,9 +397,7 @@ def _exhaustive(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steer
                           "use --search cem")
     options = np.array(list(itertools.product(range(n), repeat=cfg.slots)), dtype=np.int64)
     plans = steering.option_plans(options)
-    zero = cfg.source_noise == "zero"
-    outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, zero and cfg.interface == "handle",
-                                 zero and cfg.interface == "noise")
+    outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, *fixed_draws(cfg))
     rates = _outcome_rates(outcomes, cfg.targets, np.arange(len(options)))
     # the order a budget of N candidates meets them: a keyed random permutation, the same for every target
     order = np.argsort(rng.uniform(cfg.seed, np.arange(len(options)), 0, "control/exhaustive-order", 1)[:, 0],
@@ -401,7 +410,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: St
          ) -> SearchResult:
     """The cross-entropy method per target: categorical distributions per slot over the options, or Gaussians
     over the slot noise vectors (with `both`, over the handles and the noise together)."""
-    slots, d, zero = cfg.slots, steering.noise_dim, cfg.source_noise == "zero"
+    slots, d = cfg.slots, steering.noise_dim
     n_cat = steering.n_options if steering.categorical else (steering.n_handles if cfg.interface == "both" else 0)
     probs = {t: np.full((slots, n_cat), 1.0 / n_cat) for t in cfg.targets} if n_cat else {}
     mean = {t: np.zeros((slots, d)) for t in cfg.targets}
@@ -424,8 +433,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: St
         else:
             handles = np.concatenate(options) if n_cat else np.full((len(cfg.targets) * cfg.population, slots), -1)
             plans = Plans(handles, np.concatenate(noise))
-        outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every,
-                                     zero and cfg.interface == "handle", zero and cfg.interface == "noise")
+        outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, *fixed_draws(cfg))
         first = sum(len(p) for p in drawn_plans)
         drawn_plans.append(plans)
         for ti, target in enumerate(cfg.targets):
@@ -465,8 +473,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.Dat
     """One row per target: chosen schedule, fit and test success, free baseline, test route histogram, the
     per-stream outcomes and the best-of-N curve."""
     steering = steering_for(ck, cfg)
-    zero = cfg.source_noise == "zero"
-    zero_handle, fixed_draw = zero and cfg.interface == "handle", zero and cfg.interface == "noise"
+    fixed = fixed_draws(cfg)
     _check_search_size(cfg, steering, bench.evaluation.horizon or bench.task.horizon)
     fit = np.arange(*cfg.fit_episodes)
     test = np.arange(*cfg.test_episodes)
@@ -477,8 +484,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.Dat
     per_budget = {t: [result.best(t, n) for n in curve] for t in cfg.targets}
     # every candidate some budget chooses is rolled out once on the test streams; the full budget's is the row's
     tested_ids = sorted({c for t in cfg.targets for c, _ in per_budget[t]})
-    tested = rollout_schedules(ck, bench, cfg.seed, result.plans.take(tested_ids), test, cfg.every, zero_handle,
-                               fixed_draw)
+    tested = rollout_schedules(ck, bench, cfg.seed, result.plans.take(tested_ids), test, cfg.every, *fixed)
     tested["candidate"] = np.asarray(tested_ids)[tested.schedule.to_numpy()]
     free = _free_rollouts(ck, cfg, bench)
     hits_of = {t: _hits(tested, t) for t in cfg.targets}
@@ -486,7 +492,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.Dat
                   if hits_of[t][chosen[t][0]].any()]
     paths = dict(zip([i for i, _, _ in shown_rows], schedule_paths(
         ck, bench, cfg.seed, result.plans.take([chosen[t][0] for _, t, _ in shown_rows]),
-        np.array([e for _, _, e in shown_rows]), cfg.every, zero_handle, fixed_draw), strict=True)
+        np.array([e for _, _, e in shown_rows]), cfg.every, *fixed), strict=True)
                  ) if shown_rows else {}
     shown_episode = {i: e for i, _, e in shown_rows}
     atoms = None if steering.atoms is None else steering.atoms.astype(np.float64).reshape(-1).tolist()
@@ -501,8 +507,8 @@ def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.Dat
                      "test_success": float(_reached(mine, target).mean()), "free_success": float(free[target].mean()),
                      bench.histogram_column: mine.route.value_counts().to_json(), "fit_episodes": len(fit),
                      "test_episodes": len(test), "search": cfg.search, "every": cfg.every, "slots": cfg.slots,
-                     "source_noise": cfg.source_noise, "interface": cfg.interface, "noise_space": cfg.noise_space,
-                     "atoms": cfg.atoms,
+                     "source_noise": cfg.source_noise, "tail_noise": cfg.source_noise, "interface": cfg.interface,
+                     "noise_space": cfg.noise_space, "atoms": cfg.atoms,
                      **({"path_episode": shown_episode[i], **paths[i]} if i in paths else NO_PATH),
                      "handle_schedule": plan.handles[0].tolist(),
                      "noise_schedule": None if plan.noise is None else plan.noise[0].reshape(-1).tolist(),
@@ -533,7 +539,8 @@ def free_baseline(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> 
     return pd.DataFrame([{"target": t, "schedule": "", "fit_success": np.nan, "test_success": np.nan,
                           "free_success": float(free[t].mean()), bench.histogram_column: "", "fit_episodes": 0,
                           "test_episodes": n_test, "search": "none", "every": cfg.every, "slots": cfg.slots,
-                          "source_noise": "stream", "interface": "none", "noise_space": "", "atoms": 0, **NO_PATH,
+                          "source_noise": "stream", "tail_noise": "stream", "interface": "none", "noise_space": "",
+                          "atoms": 0, **NO_PATH,
                           "handle_schedule": None, "noise_schedule": None, "noise_atoms": None, "test_hits": None,
                           "free_hits": free[t].tolist(), "budget_candidates": None, "budget_fit_success": None,
                           "budget_test_success": None} for t in cfg.targets])

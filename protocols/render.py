@@ -445,7 +445,8 @@ def control_track(ck: Checkpoint, task: Task, row, control_meta: dict, sim) -> T
         observed.append(sim.observation()[0, sim.POSITION].copy())
 
     calls = CallLog()
-    schedule = OpenLoopSchedule(per_call, zero and interface == "handle", noise, zero and interface == "noise")
+    schedule = OpenLoopSchedule(per_call, zero and interface == "handle", noise, zero and interface == "noise",
+                                getattr(row, "tail_noise", "stream") == "zero")  # a table made before the column: free
     final = runner.run(state, schedule=schedule, calls_log=calls, on_step=record)
     stored = np.asarray(row.path, dtype=np.float32).reshape(-1, 2)
     outcome = task.outcomes(final.env)[0]

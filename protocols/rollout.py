@@ -42,7 +42,8 @@ class Intervention:
     take the handle's mean (source noise 0), as an OpenLoopSchedule's `zero_noise` does. `noise`
     sets the initial source noise of a row's calls inside the window (a noise selector's choice;
     NaN rows draw theirs), and with `fixed_handle_draw` those calls draw their handle at the
-    uniform 0.5 instead of the stream's, as an OpenLoopSchedule's `fixed_handle_draw` does.
+    uniform 0.5 instead of the stream's, as an OpenLoopSchedule's `fixed_handle_draw` does. With
+    `fixed_after` the calls after the window draw nothing from the streams either (`fix_draws`).
     """
 
     first_call: np.ndarray  # (n,) int
@@ -52,6 +53,7 @@ class Intervention:
     zero_noise: bool = False
     noise: np.ndarray | None = None  # (n, initial_noise_dim) float, NaN rows: drawn from the stream
     fixed_handle_draw: bool = False
+    fixed_after: bool = False
 
 
 class HandleSchedule(Protocol):
@@ -64,7 +66,8 @@ class HandleSchedule(Protocol):
     (source noise 0), so those calls draw nothing from the streams. A schedule may also set the
     initial source noise (`source_noise(call_index)`: (n, initial_noise_dim), NaN rows drawn from
     the stream); with `fixed_handle_draw` the calls whose noise it sets draw their handle at the
-    uniform 0.5 (the median of pi(.|s)), so they too draw nothing from the streams.
+    uniform 0.5 (the median of pi(.|s)), so they too draw nothing from the streams. A schedule may
+    name calls that draw nothing at all (`fixed_calls(call_index)`: (n,) bool; see `fix_draws`).
     """
 
     def __call__(self, observations: np.ndarray, call_index: np.ndarray, live: np.ndarray) -> np.ndarray: ...
@@ -80,6 +83,7 @@ class OpenLoopSchedule:
     zero_noise: bool = False  # forced calls take the handle's mean (source noise 0)
     noise: np.ndarray | None = None  # (calls, rows, initial_noise_dim) float
     fixed_handle_draw: bool = False  # calls whose noise is set draw their handle at the uniform 0.5
+    fixed_tail: bool = False  # the calls past the arrays' end draw nothing from the streams (`fix_draws`)
 
     def __call__(self, observations, call_index, live):
         inside = call_index < self.handles.shape[0]
@@ -96,6 +100,10 @@ class OpenLoopSchedule:
         rows = np.flatnonzero(call_index < self.noise.shape[0])
         out[rows] = self.noise[call_index[rows], rows]
         return out
+
+    def fixed_calls(self, call_index: np.ndarray) -> np.ndarray:
+        """(n,) the rows whose call lies past the schedule and draws nothing from the streams."""
+        return (call_index >= self.handles.shape[0]) & self.fixed_tail
 
 
 @dataclass
@@ -214,6 +222,8 @@ class Rollouts:
             if intervention.noise is not None:
                 noise = np.where(inside[:, None], intervention.noise[rows], np.nan)
                 self._set_noise(eps, u, noise, intervention.fixed_handle_draw)
+            if intervention.fixed_after:
+                self.fix_draws(eps, u, call >= first + intervention.window)
             forced = torch.from_numpy(forced_rows)
         if schedule is not None:
             live = np.zeros(len(state.calls), dtype=bool)
@@ -232,6 +242,9 @@ class Rollouts:
             noise = set_noise(state.calls.copy()) if set_noise is not None else None
             if noise is not None:
                 self._set_noise(eps, u, noise[rows], getattr(schedule, "fixed_handle_draw", False))
+            fixed_calls = getattr(schedule, "fixed_calls", None)
+            if fixed_calls is not None:
+                self.fix_draws(eps, u, np.asarray(fixed_calls(state.calls.copy()), dtype=bool)[rows])
             chosen = torch.from_numpy(chosen)
             forced = chosen if forced is None else torch.where(forced >= 0, forced, chosen)
         obs = ck.obs_norm.encode(state.history[rows].reshape(len(rows), -1))
@@ -264,6 +277,12 @@ class Rollouts:
         eps[given, :d] = noise[given]
         if fixed_handle_draw:
             u[given] = 0.5
+
+    def fix_draws(self, eps: np.ndarray, u: np.ndarray, rows: np.ndarray) -> None:
+        """The calls at `rows` (a mask) draw nothing from the streams: their handle at the uniform 0.5 (the
+        median of pi(.|s)) and their initial source noise 0 (a sampler's per-step noise stays on the streams)."""
+        eps[rows, :self.ck.policy.initial_noise_dim] = 0.0
+        u[rows] = 0.5
 
     def run(self, state: RolloutState, intervention: Intervention | None = None,
             calls_log: CallLog | None = None, steps_log: StepLog | None = None,

@@ -2,8 +2,9 @@
 
 With the policy frozen, a selector chooses what the policy's latent does for the next `every`
 policy calls, `slots` times from the start; after the last slot the policy samples freely to the
-episode's end. The reward is 1 when the episode ends successfully on the target route, else 0
-(given at the end). What the selector sets is the run's `Steering` (protocols/control.py): the
+episode's end (with `zero_noise`, at fixed draws). The reward is 1 when the episode ends successfully
+on the target route, else 0 (given at the end). What the selector sets is the run's `Steering`
+(protocols/control.py): the
 handle (Discrete(K)), a noise codebook atom (Discrete(M)) or a continuous initial source noise
 vector (Box(-NOISE_BOUND, NOISE_BOUND, (initial_noise_dim,)): DSRL's action, bounded as a source
 draw almost always is; actions outside are clipped to it. The Box is the source's own scale rather
@@ -16,7 +17,8 @@ observation history, the numbers the policy network reads) followed by the targe
 (over the task's outcome labels, 24 routes on Avoiding; over the targets where the task's set is
 not finite) and the slot index one-hot (`slots`). With `zero_noise` the
 calls a selector sets take fixed values for the draws it does not set (`slfm control
---source-noise zero`: the handle's mean, or the handle drawn at the uniform 0.5). Streams stay
+--source-noise zero`: the handle's mean, or the handle drawn at the uniform 0.5), and so do the calls
+after the last slot (the handle drawn at the uniform 0.5, source noise 0). Streams stay
 keyed by (seed, episode, call, purpose): an episode's free sampling, noise and outcome depend
 only on its stream episode id and the selector's actions, so a selector evaluated twice on the
 same episodes gets the same rollouts, and the stream episode ids of training and evaluation can
@@ -99,12 +101,13 @@ class SelectorBatch:
         branch = np.zeros(n, dtype=np.int64)
         if st.interface == "handle":
             iv = Intervention(first_call=start, window=self.every, handle=np.asarray(actions, dtype=np.int64),
-                              noise_branch=branch, zero_noise=self.zero_noise)
+                              noise_branch=branch, zero_noise=self.zero_noise, fixed_after=self.zero_noise)
         else:
             noise = (st.atoms[np.asarray(actions, dtype=np.int64)] if st.categorical
                      else np.clip(np.asarray(actions, dtype=np.float64).reshape(n, -1), -NOISE_BOUND, NOISE_BOUND))
             iv = Intervention(first_call=start, window=self.every, handle=np.full(n, -1, dtype=np.int64),
-                              noise_branch=branch, noise=noise, fixed_handle_draw=self.zero_noise)
+                              noise_branch=branch, noise=noise, fixed_handle_draw=self.zero_noise,
+                              fixed_after=self.zero_noise)
         stop = np.where(last, np.iinfo(np.int64).max, start + self.every)
         return runner.run(state, intervention=iv, stop_at_call=stop)
 

@@ -350,6 +350,43 @@ def test_deterministic_form_scores_in_sample_what_it_scores_held_out(cks, bench,
     assert (table.fit_success == table.test_success).all() and set(table.test_success) <= {0.0, 1.0}
 
 
+def test_with_zero_source_noise_the_calls_after_the_last_slot_draw_nothing_either(cks, physics, bench):
+    """A schedule shorter than the episodes: with the tail fixed (the handle at the uniform 0.5, source noise 0)
+    every stream gives one rollout, through the handle and through the noise; with the tail drawn they differ."""
+    from protocols.control import Plans
+
+    short = np.array([[0, 1]], dtype=np.int64)  # 2 slots x 1 call
+    streams = np.arange(8)
+    _, calls = run(cks["slfm"], physics, streams, OpenLoopSchedule(short.T.repeat(8, 1)))
+    assert (calls.groupby("episode").call.max() >= 2).all()  # every episode makes calls after the last slot
+    fixed = rollout_schedules(cks["slfm"], bench, 0, short, streams, 1, zero_noise=True, fixed_tail=True)
+    drawn = rollout_schedules(cks["slfm"], bench, 0, short, streams, 1, zero_noise=True)
+    assert fixed.route.nunique() == 1 and drawn.route.nunique() > 1
+    noise = Plans(np.full((1, 2), -1), np.zeros((1, 2, cks["slfm"].policy.initial_noise_dim)))
+    assert rollout_schedules(cks["slfm"], bench, 0, noise, streams, 1, fixed_handle_draw=True,
+                             fixed_tail=True).route.nunique() == 1
+    fm_noise = Plans(np.full((1, 2), -1), np.zeros((1, 2, cks["fm"].policy.initial_noise_dim)))
+    assert rollout_schedules(cks["fm"], bench, 0, fm_noise, streams, 1, fixed_tail=True).route.nunique() == 1
+    assert rollout_schedules(cks["fm"], bench, 0, fm_noise, streams, 1).route.nunique() > 1
+
+
+@pytest.mark.parametrize("interface", ["handle", "noise"])
+def test_a_short_schedule_with_zero_source_noise_scores_alike_in_sample_and_held_out(cks, bench, interface):
+    """The deterministic form on a schedule that ends before the episodes do (the issue's acceptance)."""
+    cfg = ControlConfig(targets=AVOIDING.outcome_labels, slots=2, every=1, search="cem", population=4, elites=2,
+                        iterations=1, fit_episodes=(0, 1), test_episodes=(1000, 1032), source_noise="zero",
+                        interface=interface, noise_space="" if interface == "handle" else "continuous")
+    import json
+
+    table = control(cks["slfm"], cfg, bench)
+    assert (table.fit_success == table.test_success).all() and set(table.test_success) <= {0.0, 1.0}
+    # every chosen schedule ends on one route on all 32 held-out streams
+    assert (table.tail_noise == "zero").all() and all(len(json.loads(h)) == 1 for h in table.test_routes)
+    # the calls after the slots drawn from the streams: the same schedules spread over routes
+    drawn_tail = control(cks["slfm"], ControlConfig(**{**cfg.to_dict(), "source_noise": "stream"}), bench)
+    assert (drawn_tail.tail_noise == "stream").all() and any(len(json.loads(h)) > 1 for h in drawn_tail.test_routes)
+
+
 def test_with_the_stream_handle_draw_the_noise_interface_is_not_deterministic_on_slfm(cks, physics, bench):
     whole = np.full((1, 52), -1)
     noise = np.zeros((1, 52, cks["slfm"].policy.initial_noise_dim))
@@ -434,3 +471,16 @@ def test_a_schedule_drawn_twice_is_rolled_out_once_with_the_same_outcomes(cks, p
         mine = together[together.schedule == i].reset_index(drop=True)
         assert mine.route.tolist() == alone.route.tolist() and mine.success.tolist() == alone.success.tolist()
     assert together.schedule.tolist() == [0, 0, 1, 1, 2, 2, 3, 3] and together.episode.tolist() == [4, 9] * 4
+
+
+def test_a_table_made_before_the_tail_was_fixed_is_reported_as_zero_in_the_slots():
+    from slfm_cli.report.control import form_text
+    from slfm_cli.report.loading import ZERO_IN_SLOTS, _label_tail
+
+    old = pd.DataFrame({"source_noise": ["stream", "zero"]})
+    assert _label_tail(old).source_noise.tolist() == ["stream", ZERO_IN_SLOTS]
+    assert _label_tail(old).tail_noise.tolist() == ["stream", "stream"]
+    new = old.assign(tail_noise=["stream", "zero"])
+    assert _label_tail(new).source_noise.tolist() == ["stream", "zero"]
+    assert form_text("cem", 4, 5, ZERO_IN_SLOTS, 1) == ("cem 4 x 5, fixed start (1 fit stream), source noise zero in "
+                                                        "the slots")

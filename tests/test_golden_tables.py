@@ -22,7 +22,8 @@ GOLDEN = Path(__file__).resolve().parent / "golden"
 sys.path.insert(0, str(GOLDEN))
 import record  # noqa: E402  (the recorder's runs and commands are the test's)
 
-ADDED = {"far_actions": 0, "unstable": False}  # columns added since the recording, and what its runs hold there
+# columns added since the recording, and what its runs hold there
+ADDED = {"far_actions": 0, "unstable": False, "tail_noise": "stream"}
 
 
 def _compare(name: str, got: pd.DataFrame, want: pd.DataFrame) -> None:

@@ -69,15 +69,15 @@ def test_a_played_schedule_is_the_open_loop_schedule(cks, physics, bench):
 
 
 def test_with_zero_source_noise_a_played_schedule_is_the_deterministic_open_loop_one(cks, physics, bench):
-    """The selector forces the handle's mean as `slfm control --source-noise zero` does: the same rollout as
-    the open-loop schedule, and, with the slots past any episode's end, the same on every stream."""
-    schedule = [0, 1, 2, 3] * 13  # 52 slots x 5 calls
+    """The selector forces the handle's mean as `slfm control --source-noise zero` does, and fixes the draws of
+    the calls after its last slot: the same rollout as the open-loop schedule, the same on every stream."""
+    schedule = [0, 1, 2]  # 3 slots x 5 calls, shorter than the episodes
     env = SelectorEnv(cks["slfm"], bench, slots=len(schedule), zero_noise=True)
     traces = []
     for episode in (0, 7):
         trace, reward, info, _ = play(env, episode, schedule, target="012")
         ref = rollout_schedules(cks["slfm"], bench, 0, np.array([schedule]), np.array([episode]), every=5,
-                                zero_noise=True)
+                                zero_noise=True, fixed_tail=True)
         assert info["route"] == ref.route[0] and info["success"] == bool(ref.success[0])
         traces.append(trace)
     np.testing.assert_array_equal(traces[0], traces[1])

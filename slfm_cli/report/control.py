@@ -105,7 +105,9 @@ def control_section(rows: pd.DataFrame, out: Path, task) -> str:
              "streams the schedule was chosen on (one: the fixed-start form). *Source noise*: "
              "`stream`, the draws a schedule does not set at its calls come from the streams as free sampling "
              "does; `zero`, they take fixed values (a forced handle's mean; with the noise interface the handle "
-             "drawn at the uniform 0.5), so a fully scheduled rollout is the same on every stream. *Interface*: "
+             "drawn at the uniform 0.5), and so do the calls after the last slot, so a rollout is the same on every "
+             "stream that starts alike; `zero in the slots`, the same at the slots' calls only, the calls after "
+             "the last slot sampling freely (tables made before `slfm control` fixed those too). *Interface*: "
              "what the selector sets, the handle, the initial source noise (a codebook of M atoms drawn once per "
              "run, or continuous vectors) or both.", ""]
     # Avoiding's rows name a backend, an obstacle radius and a preset; another task's a backend and a recipe

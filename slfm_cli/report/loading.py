@@ -162,7 +162,7 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
             if is_control and "source_noise" not in df.columns:
                 df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
             if is_control:
-                df = with_interface(df)
+                df = with_interface(_label_tail(df))
             if is_control and "open_loop_fit_success" not in df.columns:
                 # a PPO table made before its selector was scored on the fit streams holds the elites' fit
                 # score there: the selector's in-sample score is not measured
@@ -415,6 +415,17 @@ def _preset(config: dict, task_defaults: dict, ignore: tuple[str, ...] = ()) -> 
     values = {s: {k: v for k, v in (config.get(s) or {}).items() if k not in skipped}
               for s in ("model", "loss", "train")}
     return f"custom {hashlib.sha256(json.dumps(values, sort_keys=True).encode()).hexdigest()[:8]}"
+
+
+ZERO_IN_SLOTS = "zero in the slots"  # the form's label for `zero` with the calls after the slots sampled freely
+
+
+def _label_tail(df: pd.DataFrame) -> pd.DataFrame:
+    """A control table's source noise as a form: `zero` only where the calls after the last slot took fixed
+    draws as well (`tail_noise`; a table made before that column sampled them freely)."""
+    tail = df.tail_noise if "tail_noise" in df.columns else pd.Series("stream", index=df.index)
+    return df.assign(tail_noise=tail, source_noise=df.source_noise.where(
+        (df.source_noise != "zero") | (tail == "zero"), ZERO_IN_SLOTS))
 
 
 def _label_avoiding_rows(df: pd.DataFrame, meta: dict, path: Path | None = None) -> pd.DataFrame:
