@@ -4,9 +4,8 @@ With the policy frozen, a selector chooses what the policy's latent does for the
 policy calls, `slots` times from the start; after the last slot the policy samples freely to the
 episode's end (with `zero_noise`, at fixed draws). The reward is 1 when the episode ends successfully
 on the target route, else 0 (given at the end). What the selector sets is the run's `Steering`
-(protocols/control.py): the
-handle (Discrete(K)), a noise codebook atom (Discrete(M)) or a continuous initial source noise
-vector (Box(-NOISE_BOUND, NOISE_BOUND, (initial_noise_dim,)): DSRL's action, bounded as a source
+(protocols/control.py): the handle (Discrete(K)), a noise codebook atom (Discrete(M)) or a continuous
+initial source noise vector (Box(-NOISE_BOUND, NOISE_BOUND, (initial_noise_dim,)): DSRL's action, bounded as a source
 draw almost always is; actions outside are clipped to it. The Box is the source's own scale rather
 than [-1, 1], so a fresh Gaussian PPO actor, mean 0 and s.d. 1, samples the source distribution).
 
