@@ -75,7 +75,7 @@ def handle_subtask_figure(correlation: pd.DataFrame, target: Path, title: str = 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from slfm_cli.report.common import save_figure
+    from slfm_cli.core.tables import save_figure
 
     values = correlation.to_numpy(dtype=np.float64)
     finite = values[np.isfinite(values)]

@@ -55,6 +55,21 @@ def write_text(target: Path, text: str) -> None:
         tmp.unlink(missing_ok=True)
 
 
+def save_figure(fig, target: Path, rect: tuple[float, float, float, float] | None = None) -> None:
+    """Write a matplotlib figure as PNG atomically and close it; `rect`: the part of the figure
+    the panels are laid out in (room for a figure legend)."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout(rect=rect)
+    tmp = atomic_path(target)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+        plt.close(fig)
+
+
 def rows_digest(table: pa.Table) -> str:
     """SHA-256 of a table's rows: the Arrow IPC stream of its columns, schema metadata left out (it holds the
     digest), chunks combined (Parquet reads back one chunk per row group), list items named as Arrow names them

@@ -8,7 +8,8 @@ import numpy as np
 import pandas as pd
 
 from ..core.methods import label as method_label
-from .common import BACKEND_LABELS, GROUP, save_figure, training_length_figure
+from ..core.tables import save_figure
+from .common import BACKEND_LABELS, GROUP, training_length_figure
 
 # The paper's "D3IL Avoiding results" table: (success, route entropy).
 PAPER_AVOIDING = {

@@ -3,7 +3,6 @@ bootstrap and the atomic figure writer (method labels are the registry's, `core.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +10,7 @@ import pandas as pd
 
 from ..core import rng
 from ..core.methods import method_names
-from ..core.tables import atomic_path
+from ..core.tables import save_figure
 
 GROUP = ["backend", "l3_radius", "preset"]  # a report row never mixes these
 BACKEND_LABELS = {"d3il": "D3IL Panda", "pointmass": "point-mass surrogate"}
@@ -71,22 +70,6 @@ def interval(values: np.ndarray, seeds: np.ndarray, states: np.ndarray, purpose:
 def base_preset(preset: str) -> str:
     """'cpu + model.sigma_iso=1.0' -> 'cpu': the preset an FM baseline of that setting is trained with."""
     return preset.split(" + ")[0]
-
-
-
-def save_figure(fig, target: Path, rect: tuple[float, float, float, float] | None = None) -> None:
-    """Write a matplotlib figure as PNG atomically and close it; `rect`: the part of the figure
-    the panels are laid out in (room for a figure legend)."""
-    import matplotlib.pyplot as plt
-
-    fig.tight_layout(rect=rect)
-    tmp = atomic_path(target)
-    try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-        plt.close(fig)
 
 
 def training_length_figure(curves: list[tuple[str, pd.DataFrame, tuple]], panels: list[tuple[str, str]],

@@ -10,7 +10,8 @@ import pandas as pd
 
 from ..core import rng
 from ..core.methods import label as method_label
-from .common import BACKEND_LABELS, GROUP, N_BOOTSTRAP, save_figure
+from ..core.tables import save_figure
+from .common import BACKEND_LABELS, GROUP, N_BOOTSTRAP
 
 # The paper's selector results on D3IL Avoiding: joint route-and-task success over this many target routes.
 PAPER_BREADTH = {10: 1.0, 15: 0.933, 24: 0.917}

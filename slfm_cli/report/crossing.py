@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from .common import mean_spread, ordered, save_figure
+from ..core.tables import save_figure
+from .common import mean_spread, ordered
 
 
 def crossing_section(samples: pd.DataFrame, paths: pd.DataFrame | None, out: Path) -> str:

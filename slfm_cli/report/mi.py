@@ -19,8 +19,7 @@ import numpy as np
 import pandas as pd
 
 from ..core import rng
-from ..core.tables import atomic_path
-from .common import save_figure
+from ..core.tables import atomic_path, save_figure
 
 MAX_STEP = 75
 N_BOOT = 100

@@ -13,7 +13,8 @@ import numpy as np
 import pandas as pd
 
 from ..core.methods import label as method_label
-from .common import BACKEND_LABELS, GROUP, base_preset, interval, save_figure, two_level_bootstrap
+from ..core.tables import save_figure
+from .common import BACKEND_LABELS, GROUP, base_preset, interval, two_level_bootstrap
 
 METRICS = ("future_sep_m", "route_changed", "both_success", "both_success_route_change")
 KIND_ORDER = ["noise_resample", "change_z", "change_handle", "same_handle_new_noise", "same_noise", "same_handle"]

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .common import interval, save_figure, training_length_figure
+from ..core.tables import save_figure
+from .common import interval, training_length_figure
 
 # The paper's PushT column (mean max coverage)
 PAPER_PUSHT = {"fm": 0.801, "cpd": 0.814, "mm-fm": 0.279, "modal-coupling": 0.839, "z-field": 0.833, "slfm": 0.852}

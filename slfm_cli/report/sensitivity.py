@@ -23,7 +23,8 @@ import pandas as pd
 
 from ..core import rng
 from ..core.methods import label as method_label
-from .common import N_BOOTSTRAP, save_figure, two_level_bootstrap
+from ..core.tables import save_figure
+from .common import N_BOOTSTRAP, two_level_bootstrap
 
 DEPTHS = ("depth>=-0.15", "depth>=0.03")  # decision depths before the level-1 and level-2 bands
 

@@ -7,7 +7,8 @@ from pathlib import Path
 import pandas as pd
 
 from ..core.methods import label as method_label
-from .common import BACKEND_LABELS, base_preset, interval, mean_spread, save_figure
+from ..core.tables import save_figure
+from .common import BACKEND_LABELS, base_preset, interval, mean_spread
 from .protocol import METHOD_ORDER, prepare
 
 COLUMNS = ("pi_entropy", "sigma", "mean_gap", "handle_shift_rms", "noise_shift_rms", "ratio", "lift_gap")
