@@ -22,7 +22,7 @@ report avoiding-d3il $R/avoiding-d3il $R/avoiding-d3il-paper $R/avoiding-d3il-wi
 report avoiding-d3il-avx512 $R/avoiding-d3il-avx512 $R/avoiding-d3il-avx512/*=* $R/avoiding-d3il-dp-5000
 report avoiding-d3il-dp-length $R/avoiding-d3il-dp $R/avoiding-d3il-dp-length/epochs2000 \
     $R/avoiding-d3il-dp-length/epochs3000
-report avoiding-d3il-interfaces $R/avoiding-d3il-interfaces
+report avoiding-d3il-interfaces $R/avoiding-d3il-interfaces $R/avoiding-d3il-interfaces/deterministic
 report avoiding-d3il-paper-s1-avx2 $R/avoiding-d3il-paper-s1-avx2
 report avoiding-d3il-rerun $R/avoiding-d3il-rerun
 report avoiding-d3il-window/window1 $R/avoiding-d3il-window/window1
