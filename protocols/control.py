@@ -282,11 +282,12 @@ def _per_call(plans: Plans, rows_schedule: np.ndarray, every: int) -> tuple[np.n
     return handles, np.repeat(plans.noise, every, axis=1)[rows_schedule].transpose(1, 0, 2)
 
 
-def fixed_draws(cfg: ControlConfig) -> tuple[bool, bool, bool]:
+def fixed_draws(source_noise: str, interface: str, tail_noise: str | None = None) -> tuple[bool, bool, bool]:
     """(zero_noise, fixed_handle_draw, fixed_tail) of a run's rollouts: with `--source-noise zero` every draw its
-    schedule does not set takes a fixed value, at the slots' calls and at the calls after the last slot."""
-    zero = cfg.source_noise == "zero"
-    return zero and cfg.interface == "handle", zero and cfg.interface == "noise", zero
+    schedule does not set takes a fixed value, at the slots' calls and (`tail_noise`, by default the same as
+    `source_noise`) at the calls after the last slot."""
+    zero = source_noise == "zero"
+    return zero and interface == "handle", zero and interface == "noise", (tail_noise or source_noise) == "zero"
 
 
 def rollout_schedules(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: np.ndarray | Plans,
@@ -336,8 +337,7 @@ def schedule_paths(ck: Checkpoint, bench: TaskEvaluation, seed: int, schedules: 
         start = state.history[:, -1, position].copy()
         steps, calls = StepLog(), CallLog()
         runner.run(state, schedule=OpenLoopSchedule(handles, zero_noise, noise, fixed_handle_draw, fixed_tail),
-                   steps_log=steps,
-                   calls_log=calls)
+                   steps_log=steps, calls_log=calls)
     finally:
         sim.close()
     traj = per_row(steps, len(episodes))
@@ -397,7 +397,8 @@ def _exhaustive(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steer
                           "use --search cem")
     options = np.array(list(itertools.product(range(n), repeat=cfg.slots)), dtype=np.int64)
     plans = steering.option_plans(options)
-    outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, *fixed_draws(cfg))
+    fixed = fixed_draws(cfg.source_noise, cfg.interface)
+    outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, *fixed)
     rates = _outcome_rates(outcomes, cfg.targets, np.arange(len(options)))
     # the order a budget of N candidates meets them: a keyed random permutation, the same for every target
     order = np.argsort(rng.uniform(cfg.seed, np.arange(len(options)), 0, "control/exhaustive-order", 1)[:, 0],
@@ -410,7 +411,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: St
          ) -> SearchResult:
     """The cross-entropy method per target: categorical distributions per slot over the options, or Gaussians
     over the slot noise vectors (with `both`, over the handles and the noise together)."""
-    slots, d = cfg.slots, steering.noise_dim
+    slots, d, fixed = cfg.slots, steering.noise_dim, fixed_draws(cfg.source_noise, cfg.interface)
     n_cat = steering.n_options if steering.categorical else (steering.n_handles if cfg.interface == "both" else 0)
     probs = {t: np.full((slots, n_cat), 1.0 / n_cat) for t in cfg.targets} if n_cat else {}
     mean = {t: np.zeros((slots, d)) for t in cfg.targets}
@@ -433,7 +434,7 @@ def _cem(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation, steering: St
         else:
             handles = np.concatenate(options) if n_cat else np.full((len(cfg.targets) * cfg.population, slots), -1)
             plans = Plans(handles, np.concatenate(noise))
-        outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, *fixed_draws(cfg))
+        outcomes = rollout_schedules(ck, bench, cfg.seed, plans, fit, cfg.every, *fixed)
         first = sum(len(p) for p in drawn_plans)
         drawn_plans.append(plans)
         for ti, target in enumerate(cfg.targets):
@@ -473,7 +474,7 @@ def control(ck: Checkpoint, cfg: ControlConfig, bench: TaskEvaluation) -> pd.Dat
     """One row per target: chosen schedule, fit and test success, free baseline, test route histogram, the
     per-stream outcomes and the best-of-N curve."""
     steering = steering_for(ck, cfg)
-    fixed = fixed_draws(cfg)
+    fixed = fixed_draws(cfg.source_noise, cfg.interface)
     _check_search_size(cfg, steering, bench.evaluation.horizon or bench.task.horizon)
     fit = np.arange(*cfg.fit_episodes)
     test = np.arange(*cfg.test_episodes)

@@ -427,14 +427,13 @@ def check_table_checkpoint(ck: Checkpoint, meta: dict, table: Path) -> None:
 def control_track(ck: Checkpoint, task: Task, row, control_meta: dict, sim) -> Track:
     """The stored held-out rollout of one reached target's schedule (`path_episode`), re-simulated on
     its stream and checked against the stored path."""
-    from .control import row_plans
+    from .control import fixed_draws, row_plans
     from .rollout import OpenLoopSchedule
 
     every, seed = int(control_meta["every"]), int(control_meta["seed"])
     plans = row_plans(row)
     per_call = np.repeat(plans.handles, every, axis=1).T  # (calls, 1)
     noise = None if plans.noise is None else np.repeat(plans.noise, every, axis=1).transpose(1, 0, 2)
-    zero, interface = control_meta.get("source_noise") == "zero", control_meta.get("interface", "handle")
     runner = Rollouts(ck, seed, sim)
     state = runner.initial(np.array([int(row.path_episode)]))
     sim.restore(state.env)
@@ -445,8 +444,10 @@ def control_track(ck: Checkpoint, task: Task, row, control_meta: dict, sim) -> T
         observed.append(sim.observation()[0, sim.POSITION].copy())
 
     calls = CallLog()
-    schedule = OpenLoopSchedule(per_call, zero and interface == "handle", noise, zero and interface == "noise",
-                                getattr(row, "tail_noise", "stream") == "zero")  # a table made before the column: free
+    zero_noise, fixed_handle_draw, fixed_tail = fixed_draws(
+        control_meta.get("source_noise", "stream"), control_meta.get("interface", "handle"),
+        getattr(row, "tail_noise", "stream"))  # a table made before the column sampled the calls after the slots
+    schedule = OpenLoopSchedule(per_call, zero_noise, noise, fixed_handle_draw, fixed_tail)
     final = runner.run(state, schedule=schedule, calls_log=calls, on_step=record)
     stored = np.asarray(row.path, dtype=np.float32).reshape(-1, 2)
     outcome = task.outcomes(final.env)[0]
