@@ -463,6 +463,23 @@ def test_planted_tables_give_the_expected_gap_and_best_of_n_curve():
     assert controllability_gap(table.drop(columns=["test_hits"]), "old") is None
 
 
+def test_the_best_of_n_figure_puts_every_search_of_one_setting_in_one_panel():
+    from slfm_cli.report.control import _panel_grid, budget_panels, setting_text
+
+    curve = pd.DataFrame({"n": [1, 2], "test": [0.0, 0.5]})
+    fixed, held = setting_text(4, 5, "zero", 1), setting_text(4, 5, "stream", 16)
+    assert fixed == "4 x 5, fixed start (1 fit stream), source noise zero"
+    summary = [{"setting": fixed, "search": "exhaustive", "curve": curve},
+               {"setting": fixed, "search": "cem", "curve": curve},
+               {"setting": held, "search": "cem", "curve": curve},
+               {"setting": held, "search": "none", "curve": None}]
+    panels = budget_panels(summary)
+    assert list(panels) == sorted([fixed, held])
+    assert [s["search"] for s in panels[fixed]] == ["exhaustive", "cem"] and len(panels[held]) == 1
+    # at most four panels side by side; the interfaces figure spends two rows on each
+    assert _panel_grid(10) == (3, 4) and _panel_grid(3) == (1, 3) and _panel_grid(5, rows_per_panel=2) == (4, 4)
+
+
 def test_a_schedule_drawn_twice_is_rolled_out_once_with_the_same_outcomes(cks, physics, bench):
     schedules = np.array([[1, 2], [0, 3], [1, 2], [1, 2]])
     together = rollout_schedules(cks["slfm"], bench, 0, schedules, np.array([4, 9]), 5)

@@ -44,11 +44,16 @@ def interface_text(interface: str, noise_space: str, atoms: int) -> str:
     return f"{interface} ({noise_space}" + (f", M = {int(atoms)}" if noise_space == "codebook" else "") + ")"
 
 
-def form_text(search: str, slots: int, every: int, noise: str, n_fit: int) -> str:
-    """A route-control form in words: '4 x 5, held out (16 fit streams)', '24 x 1, fixed start, source noise
-    zero'."""
+def setting_text(slots: int, every: int, noise: str, n_fit: int) -> str:
+    """A form less its search, in words: '4 x 5, held out (16 fit streams)', '24 x 1, fixed start (1 fit
+    stream), source noise zero'. Searches of one setting are compared at equal candidate budget."""
     where = "fixed start (1 fit stream)" if int(n_fit) == 1 else f"held out ({fit_streams_text(int(n_fit))})"
-    return f"{search} {slots} x {every}, {where}" + ("" if noise == "stream" else f", source noise {noise}")
+    return f"{slots} x {every}, {where}" + ("" if noise == "stream" else f", source noise {noise}")
+
+
+def form_text(search: str, slots: int, every: int, noise: str, n_fit: int) -> str:
+    """A route-control form in words: 'exhaustive 4 x 5, held out (16 fit streams)'."""
+    return f"{search} {setting_text(slots, every, noise, n_fit)}"
 
 
 def _stream_matrix(g: pd.DataFrame, column: str) -> np.ndarray:
@@ -279,6 +284,7 @@ def interface_part(block: pd.DataFrame, out: Path, name: str) -> list[str]:
                      f"{reached.mean():.1f} | {in_sample.mean():.1f} | {gap_text} | "
                      f"{g.test_success.mean():.3f} | {budget} |")
         summary.append({"method": method, "interface": interface_text(iface, space, atoms), "form": form,
+                        "search": search, "setting": setting_text(slots, every, noise, n_fit),
                         "reached": reached.to_numpy(), "gap": gap, "curve": curve})
     lines.append("")
     figure, budget_figure = out / f"control_interfaces_{name}.png", out / f"control_budget_{name}.png"
@@ -288,12 +294,18 @@ def interface_part(block: pd.DataFrame, out: Path, name: str) -> list[str]:
     if any(s["curve"] is not None for s in summary):
         budget_figure_draw(summary, budget_figure)
         lines += [f"`{budget_figure.name}`: best-of-N held-out success (mean over targets and seeds) against the "
-                  "number of candidate schedules evaluated, one panel per form.", ""]
+                  "number of candidate schedules evaluated, one panel per schedule shape and fit form with every "
+                  "search of it (named in the legend), so interfaces are compared at equal search cost.", ""]
     return lines
 
 
-def _forms(summary: list[dict]) -> list[str]:
-    return sorted({s["form"] for s in summary})
+PANELS_PER_ROW = 4
+
+
+def _panel_grid(n_panels: int, rows_per_panel: int = 1) -> tuple[int, int]:
+    """(figure rows, columns) of `n_panels` panels, at most PANELS_PER_ROW side by side."""
+    columns = min(n_panels, PANELS_PER_ROW)
+    return rows_per_panel * -(-n_panels // columns), columns
 
 
 def interfaces_figure(summary: list[dict], target: Path) -> None:
@@ -302,13 +314,15 @@ def interfaces_figure(summary: list[dict], target: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    forms = _forms(summary)
-    fig, axes = plt.subplots(2, len(forms), figsize=(3.6 * len(forms), 5.6), squeeze=False)
-    for col, form in enumerate(forms):
+    forms = sorted({s["form"] for s in summary})
+    n_rows, n_cols = _panel_grid(len(forms), rows_per_panel=2)
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.6 * n_cols, 3.0 * n_rows), squeeze=False)
+    for i_form, form in enumerate(forms):
+        row, col = 2 * (i_form // n_cols), i_form % n_cols
         mine = [s for s in summary if s["form"] == form]
         labels = [f"{method_label(s['method'])}\n{s['interface']}" for s in mine]
         x = np.arange(len(mine))
-        top, bottom = axes[0, col], axes[1, col]
+        top, bottom = axes[row, col], axes[row + 1, col]
         for i, s in enumerate(mine):
             top.scatter(np.full(len(s["reached"]), i), s["reached"], s=14, color="tab:blue")
             top.hlines(s["reached"].mean(), i - 0.3, i + 0.3, color="k")
@@ -321,7 +335,21 @@ def interfaces_figure(summary: list[dict], target: Path) -> None:
         top.set_ylabel("targets reached (held out)" if col == 0 else "")
         bottom.axhline(0, color="0.6", lw=0.6)
         bottom.set_ylabel("controllability gap" if col == 0 else "")
+    for i_empty in range(len(forms), (n_rows // 2) * n_cols):
+        for ax in axes[2 * (i_empty // n_cols):2 * (i_empty // n_cols) + 2, i_empty % n_cols]:
+            ax.set_visible(False)
+    fig.tight_layout()
     save_figure(fig, target)
+
+
+def budget_panels(summary: list[dict]) -> dict[str, list[dict]]:
+    """The best-of-N figure's panels: per setting (schedule shape, source noise, fit streams) the run kinds with
+    a budget curve, whatever their search, so an exhaustive and a CEM run of one setting share a panel."""
+    panels: dict[str, list[dict]] = {}
+    for s in summary:
+        if s["curve"] is not None:
+            panels.setdefault(s["setting"], []).append(s)
+    return dict(sorted(panels.items()))
 
 
 def budget_figure_draw(summary: list[dict], target: Path) -> None:
@@ -330,17 +358,19 @@ def budget_figure_draw(summary: list[dict], target: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    forms = [f for f in _forms(summary) if any(s["curve"] is not None for s in summary if s["form"] == f)]
-    fig, axes = plt.subplots(1, len(forms), figsize=(3.8 * len(forms), 3.2), squeeze=False)
-    for ax, form in zip(axes[0], forms, strict=True):
-        for s in summary:
-            if s["form"] != form or s["curve"] is None:
-                continue
+    panels = budget_panels(summary)
+    n_rows, n_cols = _panel_grid(len(panels))
+    fig, axes = plt.subplots(n_rows, n_cols, figsize=(3.8 * n_cols, 3.2 * n_rows), squeeze=False)
+    for ax in axes.flat[len(panels):]:
+        ax.set_visible(False)
+    for ax, (setting, curves) in zip(axes.flat[:len(panels)], panels.items(), strict=True):
+        for s in curves:
             ax.plot(s["curve"].n, s["curve"].test, marker="o", ms=3,
-                    label=f"{method_label(s['method'])}, {s['interface']}")
+                    label=f"{method_label(s['method'])}, {s['interface']}, {s['search']}")
         ax.set_xscale("log", base=2)
         ax.set_xlabel("candidate schedules evaluated (N)")
         ax.set_ylabel("best-of-N held-out success")
-        ax.set_title(form, fontsize=8)
+        ax.set_title(setting, fontsize=8)
         ax.legend(fontsize=6)
+    fig.tight_layout()
     save_figure(fig, target)
