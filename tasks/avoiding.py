@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slfm_cli.core.task_contract import BatchState
+from slfm_cli.core.task_contract import BatchState, moving_rows
 from tasks.avoiding_scene import DY, MID, OFF, Y0
 
 # Levels, finish line and gaps, from the scene's constants as D3IL computes them.
@@ -272,16 +272,8 @@ class AvoidingEnv:
         if setpoints.shape != (self.n_envs, 2):
             raise ValueError(f"setpoints must have shape ({self.n_envs}, 2), got {setpoints.shape}")
         s = self._state
-        moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
-        live = np.flatnonzero(moving)
+        live = moving_rows(setpoints, s.done, active, "setpoints")
         commanded = setpoints[live]
-        if not np.isfinite(commanded).all():
-            # refused before the simulator sees it (MuJoCo would write MUJOCO_LOG.TXT into the
-            # working folder); a DataError (a ValueError) so the CLI reports it as one line
-            from slfm_cli.core.data import DataError
-
-            raise DataError("non-finite setpoints (nan or inf) reached the environment: the policy's actions "
-                            "are not finite")
         out = self.physics.step(s.physics[live], commanded)
         bad = out.unstable
         s.physics[live] = np.where(bad[:, None], s.physics[live], out.states)

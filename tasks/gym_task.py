@@ -37,7 +37,7 @@ import numpy as np
 from slfm_cli.core.config import ConfigError, RunConfig
 from slfm_cli.core.data import DataError, Dataset, episodes_to_dataset
 from slfm_cli.core.tables import FLOAT, INT
-from slfm_cli.core.task_contract import BatchState, Evaluation, Task, refuse_options
+from slfm_cli.core.task_contract import BatchState, Evaluation, Task, moving_rows, refuse_options
 
 DEFAULT_FIRST_SEED = 100_000
 MAX_LABEL_CHARS = 64
@@ -279,11 +279,7 @@ class GymSimulator:
         s = self._state
         if actions.shape != (len(s), self.shape.act_dim):
             raise ValueError(f"actions must have shape ({len(s)}, {self.shape.act_dim}), got {actions.shape}")
-        moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
-        rows = np.flatnonzero(moving)
-        if not np.isfinite(actions[rows]).all():
-            raise DataError("non-finite actions (nan or inf) reached the environment: the policy's actions "
-                            "are not finite")
+        rows = moving_rows(actions, s.done, active, "actions")
         for r in rows:
             env = self._pool[int(s.sim_id[r])]
             obs, reward, terminated, truncated, info = env.step(actions[r])

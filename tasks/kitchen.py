@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slfm_cli.core.task_contract import BatchState
+from slfm_cli.core.task_contract import BatchState, moving_rows
 
 ENV_ID = "FrankaKitchen-v1"
 MAX_STEPS = 500
@@ -313,13 +313,7 @@ class KitchenSimulator:
         s = self._state
         if actions.shape != (len(s), ACT_DIM):
             raise ValueError(f"actions must have shape ({len(s)}, {ACT_DIM}), got {actions.shape}")
-        moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
-        rows = np.flatnonzero(moving)
-        if not np.isfinite(actions[rows]).all():
-            from slfm_cli.core.data import DataError
-
-            raise DataError("non-finite actions (nan or inf) reached the environment: the policy's actions "
-                            "are not finite")
+        rows = moving_rows(actions, s.done, active, "actions")
         for r in rows:
             env = self._envs[r]
             obs, _, terminated, _, info = env.step(actions[r])

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slfm_cli.core.task_contract import BatchState
+from slfm_cli.core.task_contract import BatchState, moving_rows
 
 MAX_STEPS = 300
 TEST_SEED = 100_000  # Diffusion Policy's first PushT test seed
@@ -321,13 +321,7 @@ class PushTEnv:
         s = self._state
         if targets.shape != (len(s), 2):
             raise ValueError(f"targets must have shape ({len(s)}, 2), got {targets.shape}")
-        moving = ~s.done if active is None else ~s.done & np.asarray(active, dtype=bool)
-        rows = np.flatnonzero(moving)
-        if not np.isfinite(targets[rows]).all():
-            from slfm_cli.core.data import DataError
-
-            raise DataError("non-finite targets (nan or inf) reached the environment: the policy's actions "
-                            "are not finite")
+        rows = moving_rows(targets, s.done, active, "targets")
         for r in rows:
             sim = self._pool[int(s.sim_id[r])]
             sim.step(targets[r])

@@ -198,3 +198,15 @@ def test_step_to_refuses_non_finite_setpoints_before_the_simulator(tmp_path, mon
     assert np.array_equal(env.observation(), before)
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
     env.step_to(before[:, :2])  # finite setpoints still step
+
+
+def test_moving_rows_are_the_live_active_rows_and_only_their_commands_must_be_finite():
+    from slfm_cli.core.task_contract import moving_rows
+
+    commands = np.array([[0.0, 1.0], [np.nan, 0.0], [2.0, 2.0], [np.inf, 1.0]])
+    done = np.array([False, True, False, False])
+    active = np.array([True, True, True, False])
+    # the non-finite commands sit in a done row and an inactive one: nothing moves them, nothing refuses
+    assert moving_rows(commands, done, active, "targets").tolist() == [0, 2]
+    with pytest.raises(DataError, match="^non-finite targets \\(nan or inf\\) reached the environment"):
+        moving_rows(commands, done, None, "targets")

@@ -59,7 +59,7 @@ from typing import Any, Protocol, Self
 import numpy as np
 
 from .config import ConfigError, RunConfig
-from .data import Dataset
+from .data import DataError, Dataset
 
 # Evaluation options a command may pass a task (CLI option name: key). A task refuses the keys it does not take.
 EVALUATION_OPTIONS = {"--backend": "backend", "--l3-radius": "l3_radius",
@@ -92,6 +92,18 @@ class BatchState:
     @classmethod
     def concatenate(cls, states: Sequence[Self]) -> Self:
         return cls(**{f.name: np.concatenate([getattr(s, f.name) for s in states]) for f in fields(cls)})
+
+
+def moving_rows(commands: np.ndarray, done: np.ndarray, active: np.ndarray | None, what: str) -> np.ndarray:
+    """The rows a simulator step advances: not done, and active where `active` is given. Their commands must
+    be finite, refused before a simulator sees them (MuJoCo would write MUJOCO_LOG.TXT into the working
+    folder) as a DataError, which the CLI reports as one line."""
+    moving = ~done if active is None else ~done & np.asarray(active, dtype=bool)
+    rows = np.flatnonzero(moving)
+    if not np.isfinite(commands[rows]).all():
+        raise DataError(f"non-finite {what} (nan or inf) reached the environment: the policy's actions are not "
+                        "finite")
+    return rows
 
 
 class Simulator(Protocol):
