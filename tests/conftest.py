@@ -23,3 +23,16 @@ def physics():
     physics = PointMassPhysics(nthread=2)
     yield physics
     physics.close()
+
+
+@pytest.fixture
+def sweep_jobs(monkeypatch):
+    """The jobs `slfm sweep` hands to its runner, captured instead of run (each reported as finished)."""
+    jobs = []
+
+    def fake_sweep(given, workers=2, address=None, cpus_per_job=1.0):
+        jobs.extend(given)
+        return {str(job.run_dir): [0] for job in given}
+
+    monkeypatch.setattr("slfm_cli.sweep.sweep", fake_sweep)
+    return jobs

@@ -19,18 +19,6 @@ from slfm_cli.sweep import parse_vary
 runner = CliRunner()
 
 
-@pytest.fixture
-def captured(monkeypatch):
-    jobs = []
-
-    def fake_sweep(given, workers=2, address=None, cpus_per_job=1.0):
-        jobs.extend(given)
-        return {str(job.run_dir): [0] for job in given}
-
-    monkeypatch.setattr("slfm_cli.sweep.sweep", fake_sweep)
-    return jobs
-
-
 def sweep(tmp_path, *args):
     return runner.invoke(app, ["sweep", "--task", "crossing", "--runs", str(tmp_path / "out" / "runs"), "--results",
                                str(tmp_path / "out" / "res"), "--methods", "fm", "--seeds", "0", "--no-report", *args])
@@ -38,23 +26,23 @@ def sweep(tmp_path, *args):
 
 @pytest.mark.parametrize("vary", ["data.source=../../../ESC", "data.variant=../../../X", "data.variant=a/b",
                                   "data.variant=..", "model.source=.hidden"])
-def test_vary_values_that_would_name_other_folders_are_refused_before_any_job(tmp_path, captured, vary):
+def test_vary_values_that_would_name_other_folders_are_refused_before_any_job(tmp_path, sweep_jobs, vary):
     single_error(sweep(tmp_path, "--vary", vary), "cannot name the folders")
-    assert captured == [] and not (tmp_path / "out").exists() and not (tmp_path / "ESC").exists()
+    assert sweep_jobs == [] and not (tmp_path / "out").exists() and not (tmp_path / "ESC").exists()
     assert not (tmp_path / "X").exists()
 
 
-def test_two_spellings_of_one_value_are_refused_up_front(tmp_path, captured):
+def test_two_spellings_of_one_value_are_refused_up_front(tmp_path, sweep_jobs):
     single_error(sweep(tmp_path, "--vary", "loss.alpha=0.1,0.10"), "'0.1' and '0.10' are both 0.1")
     single_error(sweep(tmp_path, "--vary", "model.n_steps=10,0x0A"), "are both 10")
-    assert captured == []
+    assert sweep_jobs == []
 
 
 @pytest.mark.parametrize(("text", "steps"), [("0x0C", 12), ("0o7", 7)])
-def test_integer_literals_vary_the_deployment_they_name(tmp_path, captured, text, steps):
+def test_integer_literals_vary_the_deployment_they_name(tmp_path, sweep_jobs, text, steps):
     result = sweep(tmp_path, "--vary", f"model.n_steps={text}")
     assert result.exit_code == 0, result.output
-    (job,) = captured
+    (job,) = sweep_jobs
     assert job.deploy_steps == (steps,)
     assert (tmp_path / "out" / "res" / f"model.n_steps={steps}").is_dir()
 

@@ -29,30 +29,18 @@ def test_parse_vary_refuses(items, needle):
         parse_vary(items)
 
 
-@pytest.fixture
-def captured(monkeypatch):
-    jobs = []
-
-    def fake_sweep(given, workers=2, address=None, cpus_per_job=1.0):
-        jobs.extend(given)
-        return {str(job.run_dir): [0] for job in given}
-
-    monkeypatch.setattr("slfm_cli.sweep.sweep", fake_sweep)
-    return jobs
-
-
 def sweep(tmp_path, *args):
     return runner.invoke(app, ["sweep", "--runs", str(tmp_path / "runs"), "--results", str(tmp_path / "res"),
                                "--methods", "slfm", "--seeds", "0,1", "--preset", "cpu", "--no-report", *args])
 
 
-def test_every_job_changes_one_setting_from_the_base_preset(tmp_path, captured):
+def test_every_job_changes_one_setting_from_the_base_preset(tmp_path, sweep_jobs):
     result = sweep(tmp_path, "--set", "env.backend=pointmass", "--vary", "model.n_handles=2,8", "--vary",
                    "loss.alpha=0,0.1")
     assert result.exit_code == 0, result.output
-    assert len(captured) == 4 * 2  # four values x two seeds
+    assert len(sweep_jobs) == 4 * 2  # four values x two seeds
     settings = {}
-    for job in captured:
+    for job in sweep_jobs:
         varied = [item for item in job.overrides if item != "env.backend=pointmass"]
         assert len(varied) == 1 and job.preset == "cpu" and "env.backend=pointmass" in job.overrides
         assert job.run_dir == tmp_path / "runs" / varied[0] / f"slfm-s{job.seed}"
@@ -68,16 +56,16 @@ def test_every_job_changes_one_setting_from_the_base_preset(tmp_path, captured):
     (["--vary", "loss.alpha=0.1,2"], "alpha"),
     (["--set", "loss.alpha=0.1", "--vary", "loss.alpha=0,0.5"], "both name loss.alpha"),
 ])
-def test_unknown_keys_and_bad_values_are_refused_before_any_job(tmp_path, captured, args, needle):
+def test_unknown_keys_and_bad_values_are_refused_before_any_job(tmp_path, sweep_jobs, args, needle):
     single_error(sweep(tmp_path, *args), needle)
-    assert captured == [] and not (tmp_path / "runs").exists()
+    assert sweep_jobs == [] and not (tmp_path / "runs").exists()
 
 
-def test_sampler_steps_deploy_the_base_run_without_retraining(tmp_path, captured):
+def test_sampler_steps_deploy_the_base_run_without_retraining(tmp_path, sweep_jobs):
     result = sweep(tmp_path, "--vary", "model.n_steps=2,20", "--vary", "loss.alpha=0", "--intervene-states", "5")
     assert result.exit_code == 0, result.output
-    deploy_jobs = [job for job in captured if job.deploy_steps]
-    assert len(deploy_jobs) == 2 and len(captured) == 4  # one deployment job per seed; alpha trains its own runs
+    deploy_jobs = [job for job in sweep_jobs if job.deploy_steps]
+    assert len(deploy_jobs) == 2 and len(sweep_jobs) == 4  # one deployment job per seed; alpha trains its own runs
     for job in deploy_jobs:
         assert job.deploy_steps == (2, 20) and job.overrides == () and job.intervene_states == 0
         assert job.run_dir == tmp_path / "runs" / f"slfm-s{job.seed}"  # the base run, not a retrained one
