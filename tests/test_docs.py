@@ -61,6 +61,41 @@ def test_readme_gives_the_two_commands_and_ci_runs_its_test_command_first():
     assert first_command == TEST_COMMAND
 
 
+# a figure as the scorecards print it: '0.898 ± 0.040', '-0.150 [-0.237, -0.057]'
+SCORECARD_FIGURE = re.compile(r"[+-]?\d+\.\d+ (?:± \d+\.\d+|\[[+-]?\d+\.\d+, [+-]?\d+\.\d+\])")
+
+
+def findings_rows() -> list[tuple[str, str, str, Path]]:
+    """(claim, ours, verdict, scorecard) of each row of the README's Findings table, minus signs as the
+    scorecards print them."""
+    section = README.read_text().split("## Findings", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split(" | ")]
+        if len(cells) != 5 or cells[0] in ("claim", "---"):
+            continue
+        claim, _, ours, verdict, card = (c.replace("−", "-") for c in cells)
+        rows.append((claim, ours, verdict, ROOT / markdown_links(card)[0]))
+    return rows
+
+
+def test_the_readme_findings_quote_their_scorecards():
+    """Every figure of a Findings row is in the scorecard it links, and the row's first figure stands on a
+    scorecard row with the row's first verdict: a regenerated scorecard leaves no stale number or verdict."""
+    rows = findings_rows()
+    assert len(rows) >= 10
+    for claim, ours, verdict, card in rows:
+        text = card.read_text()
+        figures = SCORECARD_FIGURE.findall(ours)
+        for figure in figures:
+            assert figure in text, f"README Findings '{claim}': {figure} is not in {card.relative_to(ROOT)}"
+        if figures:
+            first_verdict = re.split(r" / |; | \(", verdict)[0]
+            assert any(figures[0] in line and f"| {first_verdict}" in line for line in text.splitlines()), (
+                f"README Findings '{claim}': no row of {card.relative_to(ROOT)} has {figures[0]} with verdict "
+                f"'{first_verdict}'")
+
+
 def test_readme_links_resolve():
     for target in markdown_links(README.read_text()):
         if re.match(r"[a-z]+:", target):
