@@ -130,3 +130,18 @@ def test_a_table_deployed_from_a_checkpoint_trained_elsewhere_names_both_machine
     text = provenance_section(tables)
     deployed = f"{made['machine']['cpu']} ({made['machine']['torch_cpu_capability']})"
     assert f"1: {rows.made_with.iloc[0]}, deployed on {deployed}, trained on Intel Xeon (AVX512)" in text
+
+
+def test_a_machine_known_from_the_last_save_is_one_cpu_kind_with_the_machine_that_deployed_it(tmp_path):
+    """A checkpoint saved before training machines were recorded names its last save's machine ('its last
+    save'): the same kind as an unrecorded table deployed there, so a contrast does not split one kind in two."""
+    here = stamp()["machine"]
+    last_save = [{"machine": here, "first_epoch": 1, "last_epoch": 10, "recorded": False}]
+    for seed, extra in ((0, {}), (1, {"training_machines": last_save})):
+        write_table(episodes(seed), tmp_path / f"avoiding_episodes-fm-s{seed}.parquet", "avoiding_episodes",
+                    {**CONFIG, "seed": seed}, {"eval_seed": seed, "backend": "pointmass", "l3_radius": 0.025,
+                                               **extra})
+    rows = collect([tmp_path])["avoiding_episodes"]
+    kind = f"{here['cpu']} ({here['torch_cpu_capability']})"
+    assert rows[rows.seed == 1].trained_on.iloc[0] == f"{kind} (its last save)"
+    assert rows.cpu_kind.unique().tolist() == [kind]

@@ -478,8 +478,9 @@ def _provenance_labels(df: pd.DataFrame, meta: dict) -> pd.DataFrame:
     made_with = ", ".join(f"{name} {versions[name]}" for name in PINNED if name in versions) or "unrecorded"
     where, training = machine_label(meta.get("machine")), trained_on(meta)
     # the CPU kind a comparison of trained policies reads: the training machine where recorded (tables made before
-    # checkpoints recorded it were deployed where they were trained, as every sweep job does)
-    kind = where if training == "unrecorded" else training
+    # checkpoints recorded it were deployed where they were trained, as every sweep job does); a machine known
+    # only from the checkpoint's last save is that kind too, so it does not split one kind in two
+    kind = where if training == "unrecorded" else trained_on(meta, qualified=False)
     return df.assign(made_with=made_with, machine=where, trained_on=training, cpu_kind=kind)
 
 
@@ -490,16 +491,17 @@ def machine_label(machine) -> str:
     return f"{machine.get('cpu', '?')} ({machine.get('torch_cpu_capability', '?')})"
 
 
-def trained_on(meta: dict) -> str:
+def trained_on(meta: dict, qualified: bool = True) -> str:
     """The machines that trained the checkpoint a table was made from, in epoch order ('unrecorded' for tables made
-    before checkpoints recorded them)."""
+    before checkpoints recorded them). `qualified` marks a machine known only as that of the checkpoint's last
+    save; unqualified, the label is the CPU kind a comparison groups by."""
     found = meta.get("training_machines")
     if not isinstance(found, list) or not found:
         return "unrecorded"
     labels = []
     for entry in found:
         label = machine_label(entry.get("machine") if isinstance(entry, dict) else None)
-        if isinstance(entry, dict) and not entry.get("recorded", True):
+        if qualified and isinstance(entry, dict) and not entry.get("recorded", True):
             label += " (its last save)"
         if label not in labels:
             labels.append(label)
