@@ -338,7 +338,6 @@ def interfaces_figure(summary: list[dict], target: Path) -> None:
     for i_empty in range(len(forms), (n_rows // 2) * n_cols):
         for ax in axes[2 * (i_empty // n_cols):2 * (i_empty // n_cols) + 2, i_empty % n_cols]:
             ax.set_visible(False)
-    fig.tight_layout()
     save_figure(fig, target)
 
 
@@ -372,5 +371,4 @@ def budget_figure_draw(summary: list[dict], target: Path) -> None:
         ax.set_ylabel("best-of-N held-out success")
         ax.set_title(setting, fontsize=8)
         ax.legend(fontsize=6)
-    fig.tight_layout()
     save_figure(fig, target)
