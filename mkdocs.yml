@@ -64,6 +64,10 @@ nav:
       - Summary: results/avoiding-d3il-paper-s1-avx2.md
       - Report: results/avoiding-d3il-paper-s1-avx2/report.md
       - Scorecard: results/avoiding-d3il-paper-s1-avx2/reproduction.md
+    - "Paper preset on one CPU kind":
+      - Summary: results/avoiding-d3il-paper-avx2.md
+      - Report: results/avoiding-d3il-paper-avx2/report.md
+      - Scorecard: results/avoiding-d3il-paper-avx2/reproduction.md
     - "One CPU kind: control and sensitivity":
       - Summary: results/avoiding-d3il-avx512.md
       - Report: results/avoiding-d3il-avx512/report.md

@@ -24,6 +24,11 @@ report avoiding-d3il-dp-length $R/avoiding-d3il-dp $R/avoiding-d3il-dp-length/ep
     $R/avoiding-d3il-dp-length/epochs3000
 report avoiding-d3il-interfaces $R/avoiding-d3il-interfaces $R/avoiding-d3il-interfaces/deterministic
 report avoiding-d3il-paper-s1-avx2 $R/avoiding-d3il-paper-s1-avx2
+# the paper preset's runs trained on one CPU kind (AMD EPYC, AVX2), seed 1 its retrain: single tables
+P=$R/avoiding-d3il-paper
+report avoiding-d3il-paper-avx2 $R/avoiding-d3il-paper-s1-avx2/avoiding_{episodes,interventions}-slfm-s1*.parquet \
+    $(ls $P/avoiding_{episodes,steps,interventions,sources}-{slfm-s0,slfm-s3,slfm-s4,fm-s0,fm-s3,fm-s4}{,-depth}.parquet \
+      2> /dev/null)
 report avoiding-d3il-rerun $R/avoiding-d3il-rerun
 report avoiding-d3il-window/window1 $R/avoiding-d3il-window/window1
 report avoiding-d3il-window/window10 $R/avoiding-d3il-window/window10

@@ -971,7 +971,7 @@ def list_tasks() -> None:
 
 @app.command()
 def report(
-    dirs: Annotated[list[Path], typer.Argument(help="Folders holding result tables.")],
+    dirs: Annotated[list[Path], typer.Argument(help="Folders holding result tables, or single tables.")],
     out: Annotated[Path | None, typer.Option(help="Where report.md and figures go; default the first folder.",
                                              **OutOpt)] = None,
 ) -> None:
@@ -984,6 +984,8 @@ def report(
             target = _output_dir(out, "--out", written)
         elif dirs[0].is_dir():  # a missing folder is named by build_report
             target = _output_dir(dirs[0], "report folder", written)
+        elif dirs[0].is_file():
+            _fail(f"report: {dirs[0]} is a table; name the report folder with --out")
         else:
             target = dirs[0]
         text = build_report(dirs, target)

@@ -125,6 +125,24 @@ def test_a_folder_named_twice_is_read_once(results, tmp_path):
     assert "| FM | 2 x 16 |" in result.output
 
 
+def test_single_tables_report_the_seeds_they_name(results, tmp_path):
+    """Tables named one by one report those seeds alone; a table named beside its folder is read once."""
+    chosen = [results / f"avoiding_{kind}-fm-s1.parquet" for kind in ("episodes", "steps", "interventions")]
+    result = report(*chosen, out=tmp_path / "one-seed")
+    assert result.exit_code == 0, result.output
+    assert "| FM | 1 x 16 |" in result.output
+    both = report(results, chosen[0], out=tmp_path / "again")
+    assert both.exit_code == 0, both.output
+    assert "| FM | 2 x 16 |" in both.output
+    s0 = [results / f"avoiding_{kind}-fm-s0.parquet" for kind in ("episodes", "steps")]
+    assert "subfolder" not in report(*s0, out=tmp_path / "s0").output
+
+
+def test_a_table_first_without_out_is_refused(results):
+    result = runner.invoke(app, ["report", str(results / "avoiding_episodes-fm-s0.parquet")])
+    single_error(result, "is a table; name the report folder with --out")
+
+
 def _plain_parquet(path):
     read_table(path)[0].to_parquet(path)  # rewritten outside slfm: the metadata is gone
 

@@ -284,6 +284,15 @@ def test_an_underpowered_verdict_says_how_many_seeds_would_decide_it():
     assert seeds_needed(3, (0.577, 1.073), 0.825, 0.825, 0.05, per_seed) == 18
 
 
+def test_an_interval_that_holds_the_number_asks_for_more_seeds_than_it_has():
+    """A skewed one-seed bootstrap interval [0.625, 0.938] around 0.812 holds the paper's 0.639 at its edge; its
+    half-width alone would call one seed enough."""
+    from slfm_cli.report.scorecard import seeds_needed, value_verdict
+
+    assert seeds_needed(1, (0.625, 0.938), 0.812, 0.639, 0.05) == 2
+    assert "about 2 seeds would decide it" in value_verdict(0.639, (0.625, 0.938), 0.812, 0.05, 1)
+
+
 def test_other_preset_reads_the_other_side_at_its_own_training_length():
     """`dp` at 3000 epochs against SL-FM at the preset's 1000: the label says so, the rows are those two."""
     longer = "cpu + train.epochs=3000"

@@ -124,51 +124,46 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
     metadata), a table whose columns lack the report's dtypes, a row two tables (or one table twice)
     hold, a per-step table of another deployment than its episodes, and tables of one report row
     trained with different settings are each a TableError naming the file(s), so a report never
-    silently covers fewer or more runs than the folders hold. A folder named twice is read once.
+    silently covers fewer or more runs than the folders hold. A folder named twice is read once, and so is a
+    table named beside its folder. Single tables may be named among the folders (a report over chosen seeds).
     """
     table_schema.cache_clear()
     _check_table_count(dirs)
     found: dict[str, list[_Table]] = {}
     flagged: list[tuple[Path, int, int]] = []
     unread: list[tuple[Path, str]] = []
-    seen: set[Path] = set()
-    for d in dirs:
-        if not d.exists():
-            raise TableError(f"report: folder not found: {d}")
-        if d.resolve() in seen:  # the same files again: reading them twice would count every row twice
+    folders = [d for d in dirs if d.is_dir()]
+    for path in _table_paths(dirs):
+        kind = _kind_or_fail(path)
+        if kind is None:
+            unread.append((path, "not an slfm table"))
+        if kind is None or kind == "train_log":
             continue
-        seen.add(d.resolve())
-        for path in sorted(d.glob("*.parquet")):
-            kind = _kind_or_fail(path)
-            if kind is None:
-                unread.append((path, "not an slfm table"))
-            if kind is None or kind == "train_log":
-                continue
-            try:
-                df, meta = read_table(path, check_rows=True)
-            except TableError as exc:
-                raise TableError(f"report: {_first_line(exc)}") from None
-            except pa.ArrowException as exc:
-                raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
-            _check_columns(path, kind, df)
-            if any(_flags(df)):
-                flagged.append((path, *_flags(df)))
-            task_name = kind.rpartition("_")[0]
-            if task_name == "avoiding":
-                df = _label_avoiding_rows(df, meta, path)
-            elif kind not in REPLAY_KINDS and task_name not in ("", "crossing", "train"):
-                df = _label_recipe_rows(df, meta, path, task_name)  # PushT, and every plugin task
-            is_control = kind.endswith("_control")
-            if is_control and "source_noise" not in df.columns:
-                df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
-            if is_control:
-                df = with_interface(_label_tail(df))
-            if is_control and "open_loop_fit_success" not in df.columns:
-                # a PPO table made before its selector was scored on the fit streams holds the elites' fit
-                # score there: the selector's in-sample score is not measured
-                df = df.assign(fit_success=df.fit_success.where(~df.search.str.startswith("ppo")))
-            df = _provenance_labels(df, meta)
-            found.setdefault(kind, []).append(_Table(path, kind, df, meta, _row_keys(kind, df, meta)))
+        try:
+            df, meta = read_table(path, check_rows=True)
+        except TableError as exc:
+            raise TableError(f"report: {_first_line(exc)}") from None
+        except pa.ArrowException as exc:
+            raise TableError(f"report: cannot read {path}: {_first_line(exc)}") from None
+        _check_columns(path, kind, df)
+        if any(_flags(df)):
+            flagged.append((path, *_flags(df)))
+        task_name = kind.rpartition("_")[0]
+        if task_name == "avoiding":
+            df = _label_avoiding_rows(df, meta, path)
+        elif kind not in REPLAY_KINDS and task_name not in ("", "crossing", "train"):
+            df = _label_recipe_rows(df, meta, path, task_name)  # PushT, and every plugin task
+        is_control = kind.endswith("_control")
+        if is_control and "source_noise" not in df.columns:
+            df = df.assign(source_noise="stream")  # made before the option: the streams' source noise
+        if is_control:
+            df = with_interface(_label_tail(df))
+        if is_control and "open_loop_fit_success" not in df.columns:
+            # a PPO table made before its selector was scored on the fit streams holds the elites' fit
+            # score there: the selector's in-sample score is not measured
+            df = df.assign(fit_success=df.fit_success.where(~df.search.str.startswith("ppo")))
+        df = _provenance_labels(df, meta)
+        found.setdefault(kind, []).append(_Table(path, kind, df, meta, _row_keys(kind, df, meta)))
     if not found:
         raise TableError(f"report: no slfm result tables under {', '.join(map(str, dirs))}")
     for kind, tables in found.items():
@@ -178,7 +173,10 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
         if kind in STEPS_OF:
             _check_same_deployment(tables, found.get(STEPS_OF[kind], []))
     below: dict[Path, int] = {}
-    for path in _in_subfolders(dirs, seen):
+    named = {d.parent.resolve() / d.name for d in dirs if d.is_file()}
+    for path in _in_subfolders(folders, {d.resolve() for d in folders}):
+        if path.parent.resolve() / path.name in named:
+            continue
         below[path.parent] = below.get(path.parent, 0) + 1
     unread += [(folder, f"a subfolder holding {n} Parquet file{'s' * (n > 1)}; name it to report it")
                for folder, n in below.items()]
@@ -189,8 +187,22 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
 MAX_TABLES = 2000  # Parquet files one report reads (each costs tens of ms to check and label)
 
 
+def _table_paths(dirs: list[Path]) -> list[Path]:
+    """The Parquet files of the named folders and the named tables, each once: keyed by its resolved folder and
+    its own name, so a folder or a table named again is read once, while a link to a table under a second name
+    stays a second table (and its rows are refused as counted twice)."""
+    paths: dict[Path, Path] = {}
+    for d in dirs:
+        if not d.exists():
+            raise TableError(f"report: folder not found: {d}")
+        for path in [d] if d.is_file() else sorted(d.glob("*.parquet")):
+            paths.setdefault(path.parent.resolve() / path.name, path)
+    return list(paths.values())
+
+
 def _check_table_count(dirs: list[Path]) -> None:
     n = sum(1 for d in dict.fromkeys(d.resolve() for d in dirs if d.is_dir()) for _ in d.glob("*.parquet"))
+    n += sum(1 for d in dirs if d.is_file())
     if n > MAX_TABLES:
         raise TableError(f"report: the folders hold {n} Parquet files, over the limit of {MAX_TABLES} per report; "
                          "report fewer folders at a time (e.g. one per method or setting)")

@@ -146,7 +146,8 @@ def seeds_needed(n: int, interval: tuple[float, float], mean: float, paper: floa
                  per_seed: np.ndarray | None = None) -> int | None:
     """Seeds at which an interval of this spread would decide the claim: shrunk enough to lie within the margin
     of the paper's number, or to exclude it, whichever needs fewer. A t-interval over seeds (`per_seed` given)
-    shrinks as t(n-1) s / sqrt(n); a bootstrap interval as 1 / sqrt(n). None when the spread is 0."""
+    shrinks as t(n-1) s / sqrt(n); a bootstrap interval as 1 / sqrt(n), whose asymmetry the half-width ignores, so
+    the count is at least n + 1 (the interval at n seeds holds the number). None when the spread is 0."""
     from scipy.stats import t
 
     gap = abs(mean - paper)
@@ -155,9 +156,9 @@ def seeds_needed(n: int, interval: tuple[float, float], mean: float, paper: floa
     if target <= 0 or half <= 0:
         return None
     if per_seed is None:
-        return min(math.ceil(n * (half / target) ** 2 - 1e-9), MAX_SEEDS_NEEDED)
+        return min(max(math.ceil(n * (half / target) ** 2 - 1e-9), n + 1), MAX_SEEDS_NEEDED)
     spread = float(np.std(per_seed, ddof=1))
-    for m in range(max(n, 2), MAX_SEEDS_NEEDED):
+    for m in range(max(n + 1, 2), MAX_SEEDS_NEEDED):
         if t.ppf(0.975, m - 1) * spread / math.sqrt(m) <= target:
             return m
     return MAX_SEEDS_NEEDED
