@@ -239,11 +239,14 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: Ta
 
     # in-sample: the selector's own success on the fit streams (the elites' is kept beside it)
     tested, fitted = score(test), score(fit)
+    # a learning rate other than the default is part of the search's name: its rows are another report row
+    lr_label = "" if ppo.learning_rate == PPOConfig.learning_rate else f", lr {ppo.learning_rate:g}"
     rows = []
     for target, (reward, routes), (fit_reward, _), (warm_reward, _) in zip(cfg.targets, tested, fitted, warm,
                                                                             strict=True):
         base = open_loop[open_loop.target == target].iloc[0].to_dict()
-        rows.append({**base, "search": f"ppo (warm start: {warm_start})", "open_loop_schedule": base["schedule"],
+        rows.append({**base, "search": f"ppo (warm start: {warm_start}{lr_label})",
+                     "open_loop_schedule": base["schedule"],
                      "open_loop_test_success": base["test_success"], "open_loop_fit_success": base["fit_success"],
                      "warm_start_test_success": float(warm_reward.mean()),
                      "schedule": "closed loop", "test_success": float(reward.mean()),

@@ -250,3 +250,16 @@ def test_ppo_noise_selector_through_the_command(tmp_path):
                                                                                     t.test_hits]
     both = runner.invoke(app, [*args[:-10], "--interface", "both", "--out", str(tmp_path / "c")])
     assert both.exit_code == 1 and both.output.count("error:") == 1
+    # another learning rate is another search: its own table and search label, reported beside the default's
+    slower = runner.invoke(app, [*args, "--ppo-lr", "1e-4", "--out", str(tmp_path / "a")])
+    assert slower.exit_code == 0, slower.output
+    name = "avoiding_control-fm-s0-ppo-lr0.0001-every3-via-noise-continuous-fit0-1.parquet"
+    lr, meta = read_table(tmp_path / "a" / name)
+    assert meta["ppo"]["learning_rate"] == 1e-4 and (lr.search == "ppo (warm start: cem, lr 0.0001)").all()
+    from slfm_cli.report.loading import collect
+
+    assert sorted(collect([tmp_path / "a"])["avoiding_control"].search.unique()) == [
+        "ppo (warm start: cem)", "ppo (warm start: cem, lr 0.0001)"]
+    for value in ("0", "nan", "2"):
+        bad = runner.invoke(app, [*args, "--ppo-lr", value, "--out", str(tmp_path / "d")])
+        assert bad.exit_code == 1 and "--ppo-lr must lie in (0, 1]" in bad.output and not (tmp_path / "d").exists()
