@@ -57,6 +57,12 @@ class PPOConfig:
     bc_epochs: int = 3000
     train_episodes: tuple[int, int] = (100_000, 1_000_000)  # stream ids PPO trains on (apart from fit/test)
 
+    @property
+    def default_rate(self) -> bool:
+        """Whether PPO runs at the default learning rate: another rate is another search (its own table name
+        and search label)."""
+        return self.learning_rate == PPOConfig.learning_rate
+
     def to_dict(self) -> dict:
         return asdict(self)
 
@@ -239,8 +245,7 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: Ta
 
     # in-sample: the selector's own success on the fit streams (the elites' is kept beside it)
     tested, fitted = score(test), score(fit)
-    # a learning rate other than the default is part of the search's name: its rows are another report row
-    lr_label = "" if ppo.learning_rate == PPOConfig.learning_rate else f", lr {ppo.learning_rate:g}"
+    lr_label = "" if ppo.default_rate else f", lr {ppo.learning_rate:g}"  # another report row
     rows = []
     for target, (reward, routes), (fit_reward, _), (warm_reward, _) in zip(cfg.targets, tested, fitted, warm,
                                                                             strict=True):

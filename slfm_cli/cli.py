@@ -731,7 +731,7 @@ def control(
                + evaluation.tag)
         # one table per search and schedule shape, so runs of another kind never overwrite the default's
         tag += "" if search in (None, "exhaustive") or search == default_search else f"-{search}"
-        tag += "" if search != "ppo" or ppo.learning_rate == PPOConfig.learning_rate else f"-lr{ppo_lr:g}"
+        tag += "" if search != "ppo" or ppo.default_rate else f"-lr{ppo.learning_rate:g}"
         tag += ("" if every == 5 else f"-every{every}") + ("" if slots == 4 else f"-slots{slots}")
         tag += "" if source_noise == "stream" else f"-noise-{source_noise}"
         # what the selector sets: the handle's tables keep the names they had before the other interfaces

@@ -128,12 +128,13 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
     table named beside its folder. Single tables may be named among the folders (a report over chosen seeds).
     """
     table_schema.cache_clear()
-    _check_table_count(dirs)
+    paths = _table_paths(dirs)
+    _check_table_count(len(paths))
     found: dict[str, list[_Table]] = {}
     flagged: list[tuple[Path, int, int]] = []
     unread: list[tuple[Path, str]] = []
     folders = [d for d in dirs if d.is_dir()]
-    for path in _table_paths(dirs):
+    for path in paths:
         kind = _kind_or_fail(path)
         if kind is None:
             unread.append((path, "not an slfm table"))
@@ -173,9 +174,9 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
         if kind in STEPS_OF:
             _check_same_deployment(tables, found.get(STEPS_OF[kind], []))
     below: dict[Path, int] = {}
-    named = {d.parent.resolve() / d.name for d in dirs if d.is_file()}
+    named = {_table_key(d) for d in dirs if d.is_file()}
     for path in _in_subfolders(folders, {d.resolve() for d in folders}):
-        if path.parent.resolve() / path.name in named:
+        if _table_key(path) in named:
             continue
         below[path.parent] = below.get(path.parent, 0) + 1
     unread += [(folder, f"a subfolder holding {n} Parquet file{'s' * (n > 1)}; name it to report it")
@@ -187,22 +188,25 @@ def collect_inputs(dirs: list[Path]) -> Inputs:
 MAX_TABLES = 2000  # Parquet files one report reads (each costs tens of ms to check and label)
 
 
+def _table_key(path: Path) -> Path:
+    """A table's identity: its resolved folder and its own name, so a folder or a table named again is one
+    table, while a link to a table under a second name stays a second table (its rows refused as counted
+    twice)."""
+    return path.parent.resolve() / path.name
+
+
 def _table_paths(dirs: list[Path]) -> list[Path]:
-    """The Parquet files of the named folders and the named tables, each once: keyed by its resolved folder and
-    its own name, so a folder or a table named again is read once, while a link to a table under a second name
-    stays a second table (and its rows are refused as counted twice)."""
+    """The Parquet files of the named folders and the named tables, each once (`_table_key`)."""
     paths: dict[Path, Path] = {}
     for d in dirs:
         if not d.exists():
             raise TableError(f"report: folder not found: {d}")
         for path in [d] if d.is_file() else sorted(d.glob("*.parquet")):
-            paths.setdefault(path.parent.resolve() / path.name, path)
+            paths.setdefault(_table_key(path), path)
     return list(paths.values())
 
 
-def _check_table_count(dirs: list[Path]) -> None:
-    n = sum(1 for d in dict.fromkeys(d.resolve() for d in dirs if d.is_dir()) for _ in d.glob("*.parquet"))
-    n += sum(1 for d in dirs if d.is_file())
+def _check_table_count(n: int) -> None:
     if n > MAX_TABLES:
         raise TableError(f"report: the folders hold {n} Parquet files, over the limit of {MAX_TABLES} per report; "
                          "report fewer folders at a time (e.g. one per method or setting)")
