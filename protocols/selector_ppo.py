@@ -11,7 +11,9 @@ a Discrete choice of codebook atoms).
    warm-started actor is scored on the test episodes before PPO (`warm_start_test_success`).
 3. PPO on `SelectorVecEnv`: N selector episodes advancing together on one batch environment; a
    finished row restarts at once with the next stream episode id of the training range, its
-   target drawn from the named target stream.
+   target drawn from the named target stream. With `bc_coef > 0` every PPO gradient step also
+   descends `bc_coef` times the elites' negative log-likelihood on a minibatch of the warm start's
+   decisions (a behaviour-cloning term that holds the actor near the elites while PPO searches).
 4. Evaluation: the deterministic selector (most probable handle or atom, or the Gaussian's mean) on
    the held-out test episodes and on the fit episodes (its in-sample score), every target on every
    episode, beside the elites' open-loop schedules on the same streams.
@@ -56,12 +58,26 @@ class PPOConfig:
     # epochs left 30% of the decisions of 24 x 1-call schedules wrong, and one wrong handle loses the route
     bc_epochs: int = 3000
     train_episodes: tuple[int, int] = (100_000, 1_000_000)  # stream ids PPO trains on (apart from fit/test)
+    bc_coef: float = 0.0  # weight of the elites' behaviour-cloning term in every PPO gradient step (0: plain PPO)
 
     @property
     def default_rate(self) -> bool:
         """Whether PPO runs at the default learning rate: another rate is another search (its own table name
         and search label)."""
         return self.learning_rate == PPOConfig.learning_rate
+
+    @property
+    def variant(self) -> str:
+        """What sets this PPO apart from the default one, for the search label (", lr 3e-05, BC 1"); another
+        learning rate or BC weight is another search, reported as its own row."""
+        return ("" if self.default_rate else f", lr {self.learning_rate:g}") + (
+            f", BC {self.bc_coef:g}" if self.bc_coef else "")
+
+    @property
+    def tag(self) -> str:
+        """The table-name suffix of `variant` ("-lr3e-05-bc1")."""
+        return ("" if self.default_rate else f"-lr{self.learning_rate:g}") + (
+            f"-bc{self.bc_coef:g}" if self.bc_coef else "")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -193,6 +209,33 @@ def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, s
     return accuracy(), epoch
 
 
+def _add_bc_term(model, obs: np.ndarray, actions: np.ndarray, coef: float, seed: int) -> None:
+    """Make every PPO gradient step descend `coef` x the elites' negative log-likelihood as well.
+
+    stable-baselines3's PPO.train has no place for another loss term; a step pre-hook on the policy's
+    optimiser adds the term's gradient to the PPO gradient just before each step (after PPO's own
+    gradient-norm clip, which the BC part does not go through). Minibatch k draws `batch_size` of the
+    elites' decisions from the named stream (seed, k, "ppo_bc_batch")."""
+    import torch
+
+    from slfm_cli.core.rng import uniform
+
+    policy = model.policy
+    discrete = np.issubdtype(actions.dtype, np.integer)
+    x = torch.as_tensor(obs, dtype=torch.float32)
+    y = torch.as_tensor(actions, dtype=torch.long if discrete else torch.float32)
+    step = [0]
+
+    def add_gradient(optimiser, args, kwargs):
+        pick = (uniform(seed, step[0], 0, "ppo_bc_batch", model.batch_size)[0] * len(x)).astype(np.int64)
+        step[0] += 1
+        with torch.enable_grad():
+            loss = -coef * policy.get_distribution(x[pick]).log_prob(y[pick]).mean()
+            loss.backward()
+
+    policy.optimizer.register_step_pre_hook(add_gradient)
+
+
 def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: TaskEvaluation,
                    warm_start: str = "exhaustive"):
     """(per-target table, the trained SB3 model, timing); see the module docstring."""
@@ -226,6 +269,8 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: Ta
     from stable_baselines3.common.logger import Logger
     model.set_logger(Logger(folder=None, output_formats=[]))
     bc_accuracy, bc_epochs = _behaviour_clone(model, bc_obs, bc_act, ppo.bc_epochs, cfg.seed)
+    if ppo.bc_coef:
+        _add_bc_term(model, bc_obs, bc_act, ppo.bc_coef, cfg.seed)
 
     def greedy(obs, slot):
         with torch.no_grad():
@@ -245,12 +290,11 @@ def train_selector(ck: Checkpoint, cfg: ControlConfig, ppo: PPOConfig, bench: Ta
 
     # in-sample: the selector's own success on the fit streams (the elites' is kept beside it)
     tested, fitted = score(test), score(fit)
-    lr_label = "" if ppo.default_rate else f", lr {ppo.learning_rate:g}"  # another report row
     rows = []
     for target, (reward, routes), (fit_reward, _), (warm_reward, _) in zip(cfg.targets, tested, fitted, warm,
                                                                             strict=True):
         base = open_loop[open_loop.target == target].iloc[0].to_dict()
-        rows.append({**base, "search": f"ppo (warm start: {warm_start}{lr_label})",
+        rows.append({**base, "search": f"ppo (warm start: {warm_start}{ppo.variant})",
                      "open_loop_schedule": base["schedule"],
                      "open_loop_test_success": base["test_success"], "open_loop_fit_success": base["fit_success"],
                      "warm_start_test_success": float(warm_reward.mean()),

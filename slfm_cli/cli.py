@@ -607,6 +607,9 @@ def control(
     ppo_envs: Annotated[int, typer.Option(help="ppo: selector episodes advancing together.")] = 32,
     ppo_lr: Annotated[float, typer.Option(
         help="ppo: learning rate of the PPO updates (the warm start's behaviour cloning keeps its own).")] = 3e-4,
+    ppo_bc: Annotated[float, typer.Option(
+        help="ppo: weight of a behaviour-cloning term on the warm start's elite decisions in every PPO update "
+             "(0: plain PPO).")] = 0.0,
     fit_episodes: Annotated[str, typer.Option(help="Stream episodes the schedules are chosen on, A-B.")] = "0-15",
     test_episodes: Annotated[str, typer.Option(help="Held-out stream episodes, C-D (at least 32).")] = "1000-1031",
     population: Annotated[int, typer.Option(help="cem: schedules per target and iteration.")] = 32,
@@ -670,6 +673,8 @@ def control(
             raise ConfigError("need 1 <= --ppo-envs <= 4096 and --ppo-envs <= --ppo-steps <= 10000000")
         if not 0 < ppo_lr <= 1:  # NaN fails this too
             raise ConfigError(f"--ppo-lr must lie in (0, 1], got {ppo_lr}")
+        if not 0 <= ppo_bc <= 1000:
+            raise ConfigError(f"--ppo-bc must lie in [0, 1000], got {ppo_bc}")
         if not (1 <= elites <= population <= 4096 and 1 <= iterations <= 100):
             raise ConfigError("need 1 <= --elites <= --population <= 4096 and 1 <= --iterations <= 100")
         fit = parse_range(fit_episodes, "--fit-episodes")
@@ -718,7 +723,7 @@ def control(
             if search == "ppo":
                 from protocols.selector_ppo import PPOConfig, train_selector
 
-                ppo = PPOConfig(timesteps=ppo_steps, n_envs=ppo_envs, learning_rate=ppo_lr)
+                ppo = PPOConfig(timesteps=ppo_steps, n_envs=ppo_envs, learning_rate=ppo_lr, bc_coef=ppo_bc)
                 table, _, timing = train_selector(ck, cfg, ppo, bench, warm_start)
                 extra.update(ppo=ppo.to_dict(), timing=timing)
             else:
@@ -731,7 +736,7 @@ def control(
                + evaluation.tag)
         # one table per search and schedule shape, so runs of another kind never overwrite the default's
         tag += "" if search in (None, "exhaustive") or search == default_search else f"-{search}"
-        tag += "" if search != "ppo" or ppo.default_rate else f"-lr{ppo.learning_rate:g}"
+        tag += ppo.tag if search == "ppo" else ""
         tag += ("" if every == 5 else f"-every{every}") + ("" if slots == 4 else f"-slots{slots}")
         tag += "" if source_noise == "stream" else f"-noise-{source_noise}"
         # what the selector sets: the handle's tables keep the names they had before the other interfaces

@@ -263,3 +263,51 @@ def test_ppo_noise_selector_through_the_command(tmp_path):
     for value in ("0", "nan", "2"):
         bad = runner.invoke(app, [*args, "--ppo-lr", value, "--out", str(tmp_path / "d")])
         assert bad.exit_code == 1 and "--ppo-lr must lie in (0, 1]" in bad.output and not (tmp_path / "d").exists()
+    # a behaviour-cloning weight is another search too, and its runs are reproducible
+    held = []
+    for out in ("a", "e"):
+        result = runner.invoke(app, [*args, "--ppo-bc", "1", "--out", str(tmp_path / out)])
+        assert result.exit_code == 0, result.output
+        held.append(read_table(tmp_path / out / "avoiding_control-fm-s0-ppo-bc1-every3-via-noise-continuous-fit0-1"
+                                                 ".parquet"))
+    assert held[0][0].equals(held[1][0]) and held[0][1]["ppo"]["bc_coef"] == 1.0
+    assert (held[0][0].search == "ppo (warm start: cem, BC 1)").all()
+    assert len(collect([tmp_path / "a"])["avoiding_control"].search.unique()) == 3
+    for value in ("-1", "nan"):
+        bad = runner.invoke(app, [*args, "--ppo-bc", value, "--out", str(tmp_path / "d")])
+        assert bad.exit_code == 1 and "--ppo-bc must lie in [0, 1000]" in bad.output and not (tmp_path / "d").exists()
+
+
+@pytest.mark.parametrize("discrete", [True, False])
+def test_the_bc_term_pulls_each_ppo_step_towards_the_elites(discrete):
+    pytest.importorskip("stable_baselines3", reason="the PPO selector needs the optional extra slfm[rl]")
+    import gymnasium as gym
+    import torch
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from protocols.selector_ppo import _add_bc_term
+
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+    act_space = gym.spaces.Discrete(4) if discrete else gym.spaces.Box(-3, 3, (2,), np.float32)
+    obs = np.linspace(-1, 1, 30, dtype=np.float32).reshape(10, 3)
+    elite_vector = np.tile(np.array([1.5, -0.5], np.float32), (10, 1))
+    actions = np.where(obs[:, 0] > 0, 3, 1) if discrete else elite_vector
+
+    def fitted(coef: float):
+        torch.manual_seed(0)  # the same initial weights for every copy; tests may touch the global RNG
+        policy = ActorCriticPolicy(obs_space, act_space, lambda _: 1e-2)
+        model = type("Model", (), {"policy": policy, "batch_size": 8})()
+        if coef:
+            _add_bc_term(model, obs, actions, coef, seed=3)
+        nll = []
+        for _ in range(100):
+            policy.optimizer.zero_grad()  # no PPO gradient: each step is the BC term's alone
+            policy.optimizer.step()
+            with torch.no_grad():
+                nll.append(float(-policy.get_distribution(torch.as_tensor(obs)).log_prob(
+                    torch.as_tensor(actions)).mean()))
+        return nll, [p.detach().clone() for p in policy.parameters()]
+
+    (nll, weights), (again, same), (plain, _) = fitted(1.0), fitted(1.0), fitted(0.0)
+    assert nll[-1] < nll[0] - 0.5 and plain[-1] == plain[0]  # the term moves the actor; without it nothing does
+    assert nll == again and all(torch.equal(a, b) for a, b in zip(weights, same, strict=True))  # keyed minibatches
