@@ -60,24 +60,20 @@ class PPOConfig:
     train_episodes: tuple[int, int] = (100_000, 1_000_000)  # stream ids PPO trains on (apart from fit/test)
     bc_coef: float = 0.0  # weight of the elites' behaviour-cloning term in every PPO gradient step (0: plain PPO)
 
-    @property
-    def default_rate(self) -> bool:
-        """Whether PPO runs at the default learning rate: another rate is another search (its own table name
-        and search label)."""
-        return self.learning_rate == PPOConfig.learning_rate
+    def _changes(self) -> list[tuple[str, float]]:
+        """The settings that make this PPO another search than the default one (its own table and report row)."""
+        return ([] if self.learning_rate == PPOConfig.learning_rate else [("lr", self.learning_rate)]) + (
+            [("BC", self.bc_coef)] if self.bc_coef else [])
 
     @property
     def variant(self) -> str:
-        """What sets this PPO apart from the default one, for the search label (", lr 3e-05, BC 1"); another
-        learning rate or BC weight is another search, reported as its own row."""
-        return ("" if self.default_rate else f", lr {self.learning_rate:g}") + (
-            f", BC {self.bc_coef:g}" if self.bc_coef else "")
+        """The search label's suffix (", lr 3e-05, BC 1")."""
+        return "".join(f", {name} {value:g}" for name, value in self._changes())
 
     @property
     def tag(self) -> str:
-        """The table-name suffix of `variant` ("-lr3e-05-bc1")."""
-        return ("" if self.default_rate else f"-lr{self.learning_rate:g}") + (
-            f"-bc{self.bc_coef:g}" if self.bc_coef else "")
+        """The table name's suffix ("-lr3e-05-bc1")."""
+        return "".join(f"-{name.lower()}{value:g}" for name, value in self._changes())
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -180,16 +176,28 @@ def _actor_actions(model, x, discrete: bool):
     return dist.probs.argmax(-1) if discrete else dist.mean
 
 
+def _elite_tensors(obs: np.ndarray, actions: np.ndarray):
+    """(observations, actions, whether the actions are discrete) as the actor's tensors."""
+    import torch
+
+    discrete = np.issubdtype(actions.dtype, np.integer)
+    return (torch.as_tensor(obs, dtype=torch.float32),
+            torch.as_tensor(actions, dtype=torch.long if discrete else torch.float32), discrete)
+
+
+def _elite_nll(policy, x, y):
+    """The actor's mean negative log-likelihood of the elites' actions y at observations x."""
+    return -policy.get_distribution(x).log_prob(y).mean()
+
+
 def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, seed: int) -> tuple[float, int]:
     """Fit the actor to the elites' actions until it reproduces all of them or `epochs` pass; returns the final
     training accuracy (the share of decisions reproduced) and the epochs run."""
     import torch
 
     policy = model.policy
-    discrete = np.issubdtype(actions.dtype, np.integer)
+    x, y, discrete = _elite_tensors(obs, actions)
     optimiser = torch.optim.Adam(policy.parameters(), lr=1e-3)
-    x = torch.as_tensor(obs, dtype=torch.float32)
-    y = torch.as_tensor(actions, dtype=torch.long if discrete else torch.float32)
     generator = torch.Generator().manual_seed(seed)
 
     def accuracy() -> float:
@@ -200,7 +208,7 @@ def _behaviour_clone(model, obs: np.ndarray, actions: np.ndarray, epochs: int, s
 
     for epoch in range(1, epochs + 1):
         for idx in torch.randperm(len(x), generator=generator).split(256):
-            loss = -policy.get_distribution(x[idx]).log_prob(y[idx]).mean()
+            loss = _elite_nll(policy, x[idx], y[idx])
             optimiser.zero_grad()
             loss.backward()
             optimiser.step()
@@ -221,16 +229,14 @@ def _add_bc_term(model, obs: np.ndarray, actions: np.ndarray, coef: float, seed:
     from slfm_cli.core.rng import uniform
 
     policy = model.policy
-    discrete = np.issubdtype(actions.dtype, np.integer)
-    x = torch.as_tensor(obs, dtype=torch.float32)
-    y = torch.as_tensor(actions, dtype=torch.long if discrete else torch.float32)
+    x, y, _ = _elite_tensors(obs, actions)
     step = [0]
 
     def add_gradient(optimiser, args, kwargs):
         pick = (uniform(seed, step[0], 0, "ppo_bc_batch", model.batch_size)[0] * len(x)).astype(np.int64)
         step[0] += 1
         with torch.enable_grad():
-            loss = -coef * policy.get_distribution(x[pick]).log_prob(y[pick]).mean()
+            loss = coef * _elite_nll(policy, x[pick], y[pick])
             loss.backward()
 
     policy.optimizer.register_step_pre_hook(add_gradient)
