@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -300,6 +301,7 @@ def interface_part(block: pd.DataFrame, out: Path, name: str) -> list[str]:
 
 
 PANELS_PER_ROW = 4
+TITLE_WIDTH = 44  # characters a panel title line holds at fontsize 8 without running into its neighbour
 
 
 def _panel_grid(n_panels: int, rows_per_panel: int = 1) -> tuple[int, int]:
@@ -331,7 +333,7 @@ def interfaces_figure(summary: list[dict], target: Path) -> None:
                 bottom.errorbar(i, point, yerr=[[point - lo], [hi - point]], fmt="o", color="tab:orange", capsize=3)
         for ax in (top, bottom):
             ax.set_xticks(x, labels, fontsize=6, rotation=30, ha="right")
-        top.set_title(form, fontsize=8)
+        top.set_title(textwrap.fill(form, TITLE_WIDTH), fontsize=8)
         top.set_ylabel("targets reached (held out)" if col == 0 else "")
         bottom.axhline(0, color="0.6", lw=0.6)
         bottom.set_ylabel("controllability gap" if col == 0 else "")
@@ -369,6 +371,6 @@ def budget_figure_draw(summary: list[dict], target: Path) -> None:
         ax.set_xscale("log", base=2)
         ax.set_xlabel("candidate schedules evaluated (N)")
         ax.set_ylabel("best-of-N held-out success")
-        ax.set_title(setting, fontsize=8)
+        ax.set_title(textwrap.fill(setting, TITLE_WIDTH), fontsize=8)
         ax.legend(fontsize=6)
     save_figure(fig, target)
